@@ -1,0 +1,48 @@
+"""``voxfuse demo``: generate a procedural RGB-D scene, fit it, evaluate and render an orbit."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..evaluation.evaluate import evaluate_run
+from ..sim.procedural import render_capture, write_nerfstudio
+from . import render as render_cmd
+from . import train as train_cmd
+
+
+def add_parser(sub, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="fit a generated scene end to end (no data needed)",
+        description="Render a procedural RGB-D scene (two spheres and a box on a checkerboard), "
+        "write it as a nerfstudio capture, fit it for about a minute, evaluate on held-out views and "
+        "render an orbit. Everything goes under --out.",
+    )
+    p.add_argument("--out", type=Path, default=Path("demo_output"), metavar="DIR")
+    p.add_argument("--max-seconds", type=float, default=60.0, metavar="S")
+    p.add_argument("--views", type=int, default=48)
+    p.add_argument("--size", type=int, default=64, help="image width and height in pixels")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    out = args.out
+    capture_dir = out / "capture"
+    run_dir = out / "run"
+    if (run_dir / "checkpoint.pt").exists():
+        (run_dir / "checkpoint.pt").unlink()  # the demo always starts afresh
+    write_nerfstudio(render_capture(args.views, args.size), capture_dir)
+    print(f"generated {args.views} RGB-D views at {args.size}x{args.size} in {capture_dir}")
+    train_args = argparse.Namespace(
+        capture=capture_dir, out=run_dir, format=None, downscale=1, max_seconds=args.max_seconds, iters=None,
+        seed=0, resume=False, preset="default", bbox=None, depth_weight=None, batch_rays=4096, quiet=False,
+    )
+    train_cmd.run(train_args)
+    m = evaluate_run(run_dir)
+    render_cmd.run(argparse.Namespace(run_dir=run_dir, out=out / "orbit", orbit=24))
+    summary = {k: m[k] for k in ("psnr", "ssim", "mae", "depth_mae_m", "n_images", "train_seconds") if k in m}
+    print("demo summary:", json.dumps(summary))
+    print(f"look at {run_dir / 'contact_sheet.png'} (render | truth | error), {run_dir / 'loss.png'} and {out / 'orbit'}")
+    return 0

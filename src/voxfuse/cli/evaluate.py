@@ -1,0 +1,28 @@
+"""``voxfuse eval RUN``: score a run on its capture's test split."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..evaluation.evaluate import evaluate_run
+
+
+def add_parser(sub, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="evaluate a run on the test split",
+        description="Render the test frames of RUN's capture and write RUN/metrics.json (psnr, ssim, "
+        "mse, rmse, mae with pixels in [0, 1]; depth_mae_m/depth_rmse_m when the capture has depth; "
+        "per-image values) and RUN/contact_sheet.png (render | ground truth | error x4).",
+    )
+    p.add_argument("run_dir", type=Path, metavar="RUN", help="run folder written by 'voxfuse train'")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    m = evaluate_run(args.run_dir)
+    line = f"{m['n_images']} test images: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, MAE {m['mae']:.4f}"
+    if "depth_mae_m" in m:
+        line += f", depth MAE {m['depth_mae_m'] * 100:.1f} cm (RMSE {m['depth_rmse_m'] * 100:.1f} cm)"
+    print(line + f"; {m['render_seconds_per_image'] * 1000:.0f} ms per image -> {args.run_dir / 'metrics.json'}")
+    return 0

@@ -1,0 +1,38 @@
+"""``voxfuse`` entry point. User errors print one line (``error: ...``) and exit 2, no traceback."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..errors import VoxfuseError
+from . import demo, evaluate, render, train
+
+COMMANDS = {"train": train, "eval": evaluate, "render": render, "demo": demo}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="voxfuse",
+        description="Fit neural voxel fields to RGB(-D) captures on a CPU, evaluate and render them.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, module in COMMANDS.items():
+        module.add_parser(sub, name)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except VoxfuseError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

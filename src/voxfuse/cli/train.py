@@ -1,0 +1,94 @@
+"""``voxfuse train CAPTURE --out RUN``: fit a field to a capture."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from ..errors import VoxfuseError
+from ..io import FORMATS, load_capture
+from ..training.checkpoint import load_checkpoint
+from ..training.config import PRESETS, RunConfig, preset
+from ..training.trainer import fit
+
+
+def add_parser(sub, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="fit a neural voxel field to a capture",
+        description="Fit a neural voxel field to the training frames of CAPTURE (a NeRF/Blender, "
+        "nerfstudio or 7-Scenes folder). Writes RUN/checkpoint.pt (atomically, every few seconds), "
+        "RUN/config.json, RUN/history.json, RUN/loss.png and RUN/train_summary.json.",
+    )
+    p.add_argument("capture", type=Path, help="capture folder (or transforms.json)")
+    p.add_argument("--out", type=Path, required=True, help="run folder to create (or resume)")
+    p.add_argument("--format", choices=sorted(FORMATS), help="force a format instead of detecting it")
+    p.add_argument("--downscale", type=int, default=1, metavar="N", help="resize images, depth and intrinsics by 1/N")
+    p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds of training")
+    p.add_argument("--iters", type=int, metavar="N", help="stop after N iterations (default %d)" % RunConfig().train.iters)
+    p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (runs bounded by --iters repeat exactly)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="named configuration")
+    p.add_argument("--bbox", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                   help="scene box in world units (default: from depth or cameras)")
+    p.add_argument("--depth-weight", type=float, help="weight of the L1 depth loss (metres)")
+    p.add_argument("--batch-rays", type=int, help="rays per iteration")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def resolve_config(args) -> RunConfig:
+    cfg = preset(args.preset)
+    train = {"seed": args.seed}
+    if args.iters is not None:
+        train["iters"] = args.iters
+    if args.max_seconds is not None:
+        train["max_seconds"] = args.max_seconds
+        if args.iters is None:
+            train["iters"] = 10**9  # the time budget decides
+    if args.depth_weight is not None:
+        train["depth_weight"] = args.depth_weight
+    if args.batch_rays is not None:
+        train["batch_rays"] = args.batch_rays
+    cfg.train = dataclasses.replace(cfg.train, **train)
+    cfg.capture = str(args.capture.resolve())
+    cfg.format = args.format
+    cfg.downscale = args.downscale
+    cfg.bbox = tuple(args.bbox) if args.bbox else None
+    return cfg
+
+
+def run(args) -> int:
+    resume_from = None
+    if args.resume:
+        resume_from = load_checkpoint(args.out)
+        cfg = RunConfig.from_dict(resume_from["config"])
+        budget = {}
+        if args.iters is not None:
+            budget["iters"] = args.iters
+        if args.max_seconds is not None:
+            budget["max_seconds"] = args.max_seconds
+        cfg.train = dataclasses.replace(cfg.train, **budget)
+        resume_from["config"] = cfg.to_dict()
+    else:
+        if (args.out / "checkpoint.pt").exists():
+            raise VoxfuseError(f"{args.out}: already holds a run; pass --resume to continue it or choose another --out")
+        cfg = resolve_config(args)
+    capture = load_capture(Path(cfg.capture), cfg.format, cfg.downscale)
+    if capture.depths is None and cfg.train.depth_weight and args.depth_weight:
+        print("note: the capture has no depth; the depth loss is off", file=sys.stderr)
+    print(f"capture: {capture.source}, {capture.n_frames} frames {capture.width}x{capture.height}, "
+          f"{len(capture.splits['train'])} train / {len(capture.splits['test'])} test, "
+          f"depth: {'yes' if capture.depths is not None else 'no'}")
+    try:
+        summary = fit(capture, cfg, args.out, resume_from, show_progress=False if args.quiet else None)
+    except KeyboardInterrupt:
+        print(f"interrupted: checkpoint saved in {args.out}; continue with --resume", file=sys.stderr)
+        return 130
+    print(json.dumps(summary))
+    print(f"trained {summary['iterations']} iterations in {summary['train_seconds']:.1f} s, "
+          f"train PSNR {summary['train_psnr']} dB; grid {summary['grid_shape']}; run in {args.out}")
+    return 0

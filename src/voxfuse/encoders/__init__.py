@@ -1,0 +1,1 @@
+"""Encodings of inputs to the decoder (positional encoding; later the pretrained image encoder)."""

@@ -1,0 +1,1 @@
+"""Image and depth metrics, and the evaluation of a run on its test split."""

@@ -1,0 +1,77 @@
+"""``voxfuse eval RUN``: render the test split, score it, write metrics.json and a contact sheet."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..io import load_capture
+from ..io.images import write_png
+from ..training.scene import FittedScene, load_run
+from ..types import Capture
+from .metrics import depth_metrics, image_metrics
+
+CONTACT_SHEET_ROWS = 6
+
+
+def capture_of_run(run_dir: Path, cfg) -> Capture:
+    return load_capture(Path(cfg.capture), cfg.format, cfg.downscale)
+
+
+def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", progress: bool = False) -> dict:
+    """Render every frame of ``split`` and return metrics (means plus per-image values) and the
+    renders, as ``(metrics, [(name, rgb, gt, z), ...])``."""
+    per_image, renders = [], []
+    render_time = 0.0
+    for i in tqdm(capture.splits[split], desc="eval", disable=not progress):
+        t0 = time.perf_counter()
+        dist = None if capture.distortion is None else capture.distortion[i]
+        rgb, z, _ = scene.render_view(capture.intrinsics[i], capture.world_from_cam[i], capture.height, capture.width, dist)
+        render_time += time.perf_counter() - t0
+        m = {"name": capture.frame_names[i] if capture.frame_names else str(i), **image_metrics(rgb, capture.images[i])}
+        if capture.depths is not None:
+            m.update(depth_metrics(z, capture.depths[i]))
+        per_image.append(m)
+        renders.append((m["name"], rgb, capture.images[i], z))
+    keys = [k for k in per_image[0] if k != "name"]
+    means = {k: float(np.nanmean([m[k] for m in per_image])) for k in keys}
+    # PSNR of the mean MSE is also common; we report the mean of per-image PSNR (NeRF convention).
+    metrics = {
+        **means,
+        "pixel_scale": "0-1",
+        "n_images": len(per_image),
+        "render_seconds_per_image": render_time / max(1, len(per_image)),
+        "image_size": [capture.width, capture.height],
+        "split": split,
+        "per_image": per_image,
+    }
+    return metrics, renders
+
+
+def contact_sheet(renders, path: Path, rows: int = CONTACT_SHEET_ROWS) -> None:
+    """Rows of render | ground truth | |error| (x4, clipped) for evenly spaced test images."""
+    if not renders:
+        return
+    pick = np.linspace(0, len(renders) - 1, min(rows, len(renders))).round().astype(int)
+    lines = []
+    for k in pick:
+        _, rgb, gt, _ = renders[k]
+        err = np.clip(np.abs(rgb - gt).mean(-1, keepdims=True) * 4.0, 0, 1).repeat(3, -1)
+        lines.append(np.concatenate([rgb, gt, err], axis=1))
+    write_png(path, np.concatenate(lines, axis=0))
+
+
+def evaluate_run(run_dir: Path, progress: bool = True) -> dict:
+    run_dir = Path(run_dir)
+    scene, cfg, state = load_run(run_dir)
+    capture = capture_of_run(run_dir, cfg)
+    metrics, renders = evaluate_scene(scene, capture, "test", progress)
+    metrics["train_seconds"] = float(state["seconds"])
+    metrics["train_iterations"] = int(state["it"])
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    contact_sheet(renders, run_dir / "contact_sheet.png")
+    return metrics

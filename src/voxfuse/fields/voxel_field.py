@@ -1,0 +1,173 @@
+"""A DeepVoxels/DirectVoxGO-style field: a dense density grid, a feature grid and an MLP decoder.
+
+* Density: ``sigma(x) = softplus(D(x) + b) / s`` (per scene unit), ``D`` trilinear in the density
+  grid, ``s`` the voxel size and ``b`` a shift chosen so that an untrained grid has opacity
+  ``alpha_init`` over one sample step (DirectVoxGO's density shift).
+* Colour: ``c(x, d) = sigmoid(F(x)[:3] + MLP(F(x), gamma(d)))``, ``F`` trilinear in the feature
+  grid, ``gamma`` the positional encoding of the unit view direction. The MLP's last layer starts
+  at zero, so fitting starts as a direct colour grid and the MLP adds view dependence.
+* ``use_decoder = False`` skips the MLP (colour ``sigmoid(F(x)[:3])``, DirectVoxGO's coarse stage),
+  which makes the first, densely sampled phase of fitting cheap.
+* Voxels are cubes; ``n_voxels`` sets the vertex budget over the box; :meth:`resampled` moves the
+  field to another box or resolution (coarse-to-fine growth, box tightening).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..conventions import grid_vertex_coords
+from ..encoders.positional import encoded_size, positional_encoding
+from ..rendering.interp import GradSink, trilinear
+
+
+@dataclass
+class GridConfig:
+    """Voxel grid and decoder sizes."""
+
+    n_voxels_start: int = 64**3  # vertex budget of the first grid
+    n_voxels_end: int = 160**3  # vertex budget after coarse-to-fine growth
+    n_features: int = 12
+    alpha_init: float = 1e-4  # opacity of one sample step in an untrained grid
+    step_ratio: float = 0.5  # sample spacing in voxels
+    mlp_width: int = 64
+    mlp_layers: int = 2  # hidden layers
+    dir_freqs: int = 4
+
+
+def box_shape(lo: np.ndarray, hi: np.ndarray, n_voxels: int) -> tuple[tuple[int, int, int], float]:
+    """Vertex counts and cubic voxel size so that about ``n_voxels`` vertices cover ``[lo, hi]``."""
+    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    voxel = float((np.prod(extent) / n_voxels) ** (1.0 / 3.0))
+    shape = tuple(int(max(2, math.ceil(e / voxel) + 1)) for e in extent)
+    return shape, voxel
+
+
+class VoxelField:
+    """Grids (as channels-last tensors) plus the decoder; gradients for the grids go to sinks."""
+
+    def __init__(self, cfg: GridConfig, lo, hi, density: torch.Tensor, features: torch.Tensor, mlp: nn.Module):
+        self.cfg = cfg
+        self.lo = np.asarray(lo, np.float64)
+        self.voxel_size = float((np.asarray(hi) - self.lo)[0] / (density.shape[0] - 1))
+        self.hi = self.lo + self.voxel_size * (np.array(density.shape[:3]) - 1)
+        self.density = density.contiguous()
+        self.features = features.contiguous()
+        self.mlp = mlp
+        self.density_sink = GradSink(tuple(self.density.shape))
+        self.feature_sink = GradSink(tuple(self.features.shape))
+        s = -math.log(1.0 - cfg.alpha_init) / cfg.step_ratio
+        self.shift = math.log(math.expm1(s))
+        self._lo_t = torch.tensor(self.lo, dtype=torch.float32)
+        self.use_decoder = True
+
+    # construction --------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, cfg: GridConfig, lo, hi, n_voxels: int | None = None, seed: int = 0) -> "VoxelField":
+        shape, voxel = box_shape(lo, hi, n_voxels or cfg.n_voxels_start)
+        lo = np.asarray(lo, np.float64)
+        hi = lo + voxel * (np.array(shape) - 1)
+        gen = torch.Generator().manual_seed(seed)
+        density = torch.zeros(*shape, 1)
+        features = torch.zeros(*shape, cfg.n_features)
+        return cls(cfg, lo, hi, density, features, make_decoder(cfg, gen))
+
+    def resampled(self, lo, hi, n_voxels: int) -> "VoxelField":
+        """The same field on a new box / resolution: new vertices take the trilinear value of the old
+        grids at their positions (points outside the old box take the nearest border value)."""
+        shape, voxel = box_shape(lo, hi, n_voxels)
+        lo = np.asarray(lo, np.float64)
+        axes = [lo[a] + voxel * np.arange(shape[a]) for a in range(3)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        coords = torch.from_numpy(grid_vertex_coords(pts, self.lo, self.voxel_size).astype(np.float32))
+        with torch.no_grad():
+            dens = trilinear(self.density, coords).reshape(*shape, 1)
+            feats = trilinear(self.features, coords).reshape(*shape, -1)
+        field = VoxelField(self.cfg, lo, lo + voxel * (np.array(shape) - 1), dens, feats, self.mlp)
+        field.use_decoder = self.use_decoder
+        return field
+
+    # evaluation ----------------------------------------------------------------------------------
+    @property
+    def step(self) -> float:
+        """Sample spacing along rays (scene units)."""
+        return self.cfg.step_ratio * self.voxel_size
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.density.shape[:3])
+
+    def _coords(self, positions: torch.Tensor) -> torch.Tensor:
+        return (positions - self._lo_t) / self.voxel_size
+
+    def sigma(self, positions: torch.Tensor) -> torch.Tensor:
+        """Density per scene unit at ``[n, 3]`` points -> ``[n]``."""
+        sink = self.density_sink if torch.is_grad_enabled() else None
+        raw = trilinear(self.density, self._coords(positions), sink)[:, 0]
+        return nn.functional.softplus(raw + self.shift) / self.voxel_size
+
+    def rgb(self, positions: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """Colour in [0, 1] at ``[n, 3]`` points seen along unit directions ``[n, 3]`` -> ``[n, 3]``."""
+        sink = self.feature_sink if torch.is_grad_enabled() else None
+        feat = trilinear(self.features, self._coords(positions), sink)
+        if not self.use_decoder:
+            return torch.sigmoid(feat[:, :3])
+        enc = positional_encoding(dirs, self.cfg.dir_freqs)
+        return torch.sigmoid(feat[:, :3] + self.mlp(torch.cat([feat, enc], -1)))
+
+    def occupancy(self, alpha_threshold: float) -> np.ndarray:
+        """Cells ``[X-1, Y-1, Z-1]`` where some vertex has step opacity above the threshold.
+
+        Trilinear density inside a cell never exceeds its largest vertex, and softplus is monotone,
+        so a cell marked empty holds no sample above the threshold.
+        """
+        raw = self.density[..., 0].numpy()
+        s = np.logaddexp(0.0, raw + self.shift) * self.cfg.step_ratio  # sigma * step
+        alpha = -np.expm1(-s)
+        hot = alpha > alpha_threshold
+        occ = np.zeros(tuple(n - 1 for n in hot.shape), bool)
+        for di in (0, 1):
+            for dj in (0, 1):
+                for dk in (0, 1):
+                    occ |= hot[di : di + occ.shape[0], dj : dj + occ.shape[1], dk : dk + occ.shape[2]]
+        return occ
+
+    # persistence -------------------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "lo": self.lo.tolist(),
+            "hi": self.hi.tolist(),
+            "density": self.density,
+            "features": self.features,
+            "mlp": self.mlp.state_dict(),
+            "use_decoder": self.use_decoder,
+        }
+
+    @classmethod
+    def from_state(cls, cfg: GridConfig, state: dict) -> "VoxelField":
+        mlp = make_decoder(cfg, torch.Generator().manual_seed(0))
+        mlp.load_state_dict(state["mlp"])
+        field = cls(cfg, state["lo"], state["hi"], state["density"], state["features"], mlp)
+        field.use_decoder = bool(state.get("use_decoder", True))
+        return field
+
+
+def make_decoder(cfg: GridConfig, gen: torch.Generator) -> nn.Module:
+    """``[features, gamma(d)] -> hidden (ReLU) x mlp_layers -> 3``; last layer zero-initialised."""
+    width_in = cfg.n_features + encoded_size(3, cfg.dir_freqs)
+    layers: list[nn.Module] = []
+    for _ in range(cfg.mlp_layers):
+        lin = nn.Linear(width_in, cfg.mlp_width)
+        nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=gen)
+        nn.init.zeros_(lin.bias)
+        layers += [lin, nn.ReLU()]
+        width_in = cfg.mlp_width
+    out = nn.Linear(width_in, 3)
+    nn.init.zeros_(out.weight)
+    nn.init.zeros_(out.bias)
+    return nn.Sequential(*layers, out)

@@ -1,0 +1,49 @@
+"""Pieces shared by the loaders: JSON reading, hold-out splits, intrinsics scaling."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import VoxfuseError
+
+#: Formats without their own splits hold out every ``HOLDOUT_EVERY``-th frame for testing.
+HOLDOUT_EVERY = 8
+
+
+def read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise VoxfuseError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise VoxfuseError(f"{path}: not valid JSON ({exc})") from None
+
+
+def holdout_splits(n: int) -> dict[str, np.ndarray]:
+    """Deterministic split: frames 0, 8, 16, ... are test frames, the rest train."""
+    idx = np.arange(n)
+    test = idx % HOLDOUT_EVERY == 0
+    if n < 2:
+        test[:] = False
+    return {"train": idx[~test], "test": idx[test] if test.any() else idx[:1]}
+
+
+def scale_intrinsics(intrinsics: np.ndarray, factor: int) -> np.ndarray:
+    """``(fx, fy, cx, cy) / factor``: exact for box downscaling with pixel centres at +0.5."""
+    return np.asarray(intrinsics, np.float64) / float(factor)
+
+
+def matrix4(value, where: str) -> np.ndarray:
+    """Parse a 4x4 (or 3x4, padded) matrix, or raise naming ``where``."""
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise VoxfuseError(f"{where}: transform_matrix is not a numeric matrix") from None
+    if m.shape == (3, 4):
+        m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
+    if m.shape != (4, 4):
+        raise VoxfuseError(f"{where}: transform_matrix must be 4x4, got shape {m.shape}")
+    return m

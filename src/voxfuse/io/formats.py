@@ -1,0 +1,53 @@
+"""Format registry: name -> (detector, loader). ``load_capture`` detects the format of a folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from ..errors import VoxfuseError
+from ..types import Capture
+from .blender import is_blender, load_blender
+from .nerfstudio import is_nerfstudio, load_nerfstudio
+from .sevenscenes import is_7scenes, load_7scenes
+
+FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[..., Capture]]] = {
+    "blender": (is_blender, load_blender),
+    "nerfstudio": (is_nerfstudio, load_nerfstudio),
+    "7scenes": (is_7scenes, load_7scenes),
+}
+
+
+def detect_format(path: Path) -> str:
+    """The first format whose detector accepts ``path`` (a folder, or a transforms.json file)."""
+    path = Path(path)
+    if not path.exists():
+        raise VoxfuseError(f"{path}: no such file or folder")
+    if path.is_file():
+        if path.name == "transforms.json":
+            return "nerfstudio"
+        if path.name.startswith("transforms_") and path.suffix == ".json":
+            return "blender"
+        raise VoxfuseError(f"{path}: give the capture folder (or a transforms.json), not this file")
+    for name, (detect, _) in FORMATS.items():
+        if detect(path):
+            return name
+    raise VoxfuseError(
+        f"{path}: unknown capture format (looked for transforms_train.json, transforms.json, "
+        f"frame-*.pose.txt); use --format {{{','.join(FORMATS)}}}"
+    )
+
+
+def load_capture(path: Path, fmt: str | None = None, downscale: int = 1) -> Capture:
+    """Load a capture in the named format (detected when ``fmt`` is None), resized by ``downscale``."""
+    path = Path(path)
+    if downscale < 1:
+        raise VoxfuseError(f"--downscale must be a positive integer, got {downscale}")
+    fmt = fmt or detect_format(path)
+    if fmt not in FORMATS:
+        raise VoxfuseError(f"unknown format '{fmt}'; known: {', '.join(FORMATS)}")
+    if not path.exists():
+        raise VoxfuseError(f"{path}: no such file or folder")
+    if path.is_file() and fmt == "blender":
+        path = path.parent
+    return FORMATS[fmt][1](path, downscale=downscale)

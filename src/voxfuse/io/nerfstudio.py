@@ -1,0 +1,109 @@
+"""nerfstudio ``transforms.json``.
+
+Intrinsics come from ``fl_x``/``fl_y``/``cx``/``cy``/``w``/``h`` (or ``camera_angle_x`` and
+optionally ``camera_angle_y``), at the top level or per frame; OPENCV distortion ``k1 k2 p1 p2``;
+``transform_matrix`` is camera-to-world in OpenGL axes unless ``"camera_axes": "opencv"``.
+Optional per-frame ``depth_file_path`` (16-bit PNG) scaled by ``depth_unit_scale_factor``
+(metres per unit, default 1e-3 = millimetres) and ``timestamp`` (seconds). Splits come from
+``train_filenames``/``test_filenames`` if present, else every 8th frame is held out.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..conventions import opencv_from_opengl_pose
+from ..errors import VoxfuseError
+from ..types import Capture
+from .common import holdout_splits, matrix4, read_json, scale_intrinsics
+from .images import downscale_depth, downscale_image, read_depth, read_rgb
+
+DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
+
+
+def is_nerfstudio(folder: Path) -> bool:
+    return (folder / "transforms.json").is_file()
+
+
+def _intrinsics(meta: dict, frame: dict, w: int, h: int, where: str) -> np.ndarray:
+    get = lambda k: frame.get(k, meta.get(k))  # noqa: E731
+    fx, fy = get("fl_x"), get("fl_y")
+    if fx is None:
+        ang_x = get("camera_angle_x")
+        if ang_x is None:
+            raise VoxfuseError(f"{where}: needs 'fl_x' or 'camera_angle_x'")
+        fx = 0.5 * w / np.tan(0.5 * float(ang_x))
+    if fy is None:
+        ang_y = get("camera_angle_y")
+        fy = 0.5 * h / np.tan(0.5 * float(ang_y)) if ang_y is not None else fx
+    cx, cy = get("cx"), get("cy")
+    return np.array([fx, fy, 0.5 * w if cx is None else cx, 0.5 * h if cy is None else cy], np.float64)
+
+
+def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
+    path = Path(path)
+    meta_path = path if path.suffix == ".json" else path / "transforms.json"
+    folder = meta_path.parent
+    meta = read_json(meta_path)
+    frames = meta.get("frames")
+    if not frames:
+        raise VoxfuseError(f"{meta_path}: no frames listed")
+    axes = meta.get("camera_axes", "opengl").lower()
+    if axes not in ("opengl", "opencv"):
+        raise VoxfuseError(f"{meta_path}: camera_axes must be 'opengl' or 'opencv', got '{axes}'")
+    depth_scale = float(meta.get("depth_unit_scale_factor", 1e-3))
+    images, depths, intr, dist, poses, stamps, names = [], [], [], [], [], [], []
+    for k, fr in enumerate(frames):
+        where = f"{meta_path} frame {k}"
+        if "file_path" not in fr or "transform_matrix" not in fr:
+            raise VoxfuseError(f"{where}: needs 'file_path' and 'transform_matrix'")
+        img_path = folder / fr["file_path"]
+        img = read_rgb(img_path)
+        h, w = img.shape[:2]
+        exp_w, exp_h = fr.get("w", meta.get("w")), fr.get("h", meta.get("h"))
+        if (exp_w is not None and int(exp_w) != w) or (exp_h is not None and int(exp_h) != h):
+            raise VoxfuseError(f"{img_path}: image is {w}x{h} but transforms.json says {exp_w}x{exp_h}")
+        intr.append(scale_intrinsics(_intrinsics(meta, fr, w, h, where), downscale))
+        dist.append([float(fr.get(key, meta.get(key, 0.0))) for key in DISTORTION_KEYS])
+        images.append(downscale_image(img, downscale))
+        if "depth_file_path" in fr:
+            dpath = folder / fr["depth_file_path"]
+            depth = read_depth(dpath, depth_scale)
+            if depth.shape != (h, w):
+                raise VoxfuseError(f"{dpath}: depth is {depth.shape[1]}x{depth.shape[0]} but the image is {w}x{h}")
+            depths.append(downscale_depth(depth, downscale))
+        pose = matrix4(fr["transform_matrix"], where)
+        poses.append(opencv_from_opengl_pose(pose) if axes == "opengl" else pose)
+        if "timestamp" in fr:
+            stamps.append(float(fr["timestamp"]))
+        names.append(str(Path(fr["file_path"]).with_suffix("")))
+    n = len(frames)
+    if depths and len(depths) != n:
+        raise VoxfuseError(f"{meta_path}: only {len(depths)} of {n} frames have 'depth_file_path'")
+    if stamps and len(stamps) != n:
+        raise VoxfuseError(f"{meta_path}: only {len(stamps)} of {n} frames have 'timestamp'")
+    shapes = {im.shape for im in images}
+    if len(shapes) != 1:
+        raise VoxfuseError(f"{meta_path}: images have different sizes {sorted(shapes)}")
+    splits = holdout_splits(n)
+    if "train_filenames" in meta and "test_filenames" in meta:
+        by_name = {str(Path(fr["file_path"])): i for i, fr in enumerate(frames)}
+        for split in ("train", "test"):
+            missing = [f for f in meta[f"{split}_filenames"] if str(Path(f)) not in by_name]
+            if missing:
+                raise VoxfuseError(f"{meta_path}: {split}_filenames lists unknown files, e.g. {missing[0]}")
+            splits[split] = np.array([by_name[str(Path(f))] for f in meta[f"{split}_filenames"]], np.int64)
+    distortion = np.array(dist, np.float64)
+    return Capture(
+        images=np.stack(images),
+        intrinsics=np.stack(intr),
+        world_from_cam=np.stack(poses),
+        depths=np.stack(depths) if depths else None,
+        distortion=distortion if np.any(distortion) else None,
+        timestamps=np.array(stamps) if stamps else None,
+        splits=splits,
+        frame_names=names,
+        source=f"nerfstudio:{meta_path}",
+    ).validate()

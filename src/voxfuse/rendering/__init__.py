@@ -1,0 +1,1 @@
+"""Rays, sampling, occupancy, compositing and the fast CPU kernels behind them."""

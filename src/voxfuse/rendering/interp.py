@@ -1,0 +1,94 @@
+"""Trilinear lookup in a channels-last vertex grid, differentiable with respect to the grid.
+
+Fast path: numba kernels (:mod:`voxfuse.rendering.kernels`) whose backward scatters only into
+the touched vertices, either into a dense gradient it returns (for autograd/gradcheck) or into a
+:class:`GradSink` kept across steps (for the sparse optimiser, avoiding a dense zero-fill each
+step). Reference: :func:`trilinear_reference`, eight gathers in plain PyTorch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from . import kernels
+
+
+class GradSink:
+    """A persistent gradient buffer for one grid plus a mask of the vertices written since the last
+    optimiser step."""
+
+    def __init__(self, shape: tuple[int, ...], dtype=np.float32):
+        self.grad = np.zeros(shape, dtype)
+        self.touched = np.zeros(shape[:3], np.uint8)
+
+    def rows(self) -> np.ndarray:
+        """Flat indices of touched vertices (and clear the mask)."""
+        idx = np.flatnonzero(self.touched)
+        self.touched[:] = 0
+        return idx
+
+
+def _clamp_corner(u: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    u = u.clamp(0.0, n - 1.0)
+    i0 = torch.floor(u).long().clamp(0, n - 2)
+    return i0, u - i0
+
+
+def trilinear_reference(grid: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    """Plain PyTorch reference: ``sum_{a,b,c in {0,1}} w_a(x) w_b(y) w_c(z) grid[i+a, j+b, k+c]``.
+
+    grid ``[X, Y, Z, C]``, coords ``[n, 3]`` vertex coordinates (clamped to the grid) -> ``[n, C]``.
+    Example: a 2x2x2 grid holding ``x`` index as value, coords (0.25, 0, 0) -> 0.25.
+    """
+    nx, ny, nz, _ = grid.shape
+    i, fx = _clamp_corner(coords[:, 0], nx)
+    j, fy = _clamp_corner(coords[:, 1], ny)
+    k, fz = _clamp_corner(coords[:, 2], nz)
+    out = 0.0
+    for di, wx in ((0, 1 - fx), (1, fx)):
+        for dj, wy in ((0, 1 - fy), (1, fy)):
+            for dk, wz in ((0, 1 - fz), (1, fz)):
+                w = (wx * wy * wz)[:, None]
+                out = out + w * grid[i + di, j + dj, k + dk]
+    return out
+
+
+class _Trilinear(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, grid: torch.Tensor, coords: torch.Tensor, sink: GradSink | None):
+        g = grid.detach().numpy()
+        c = np.ascontiguousarray(coords.detach().numpy(), dtype=g.dtype)
+        out = np.empty((c.shape[0], g.shape[3]), g.dtype)
+        kernels.trilinear_forward(g, c, out)
+        ctx.sink = sink
+        ctx.grid_shape = g.shape
+        ctx.save_for_backward(torch.from_numpy(c))
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        (coords,) = ctx.saved_tensors
+        go = np.ascontiguousarray(grad_out.numpy())
+        c = coords.numpy()
+        if ctx.sink is not None:
+            kernels.trilinear_backward(go.astype(ctx.sink.grad.dtype, copy=False), c, ctx.sink.grad, ctx.sink.touched)
+            return None, None, None
+        dense = np.zeros(ctx.grid_shape, go.dtype)
+        touched = np.zeros(ctx.grid_shape[:3], np.uint8)
+        kernels.trilinear_backward(go, c, dense, touched)
+        return torch.from_numpy(dense), None, None
+
+
+def trilinear(grid: torch.Tensor, coords: torch.Tensor, sink: GradSink | None = None) -> torch.Tensor:
+    """Fast trilinear lookup (same maths as :func:`trilinear_reference`).
+
+    With a ``sink``, the grid gradient is accumulated there (and ``grid.grad`` stays empty).
+    The grid must be a contiguous CPU tensor; ``coords`` do not receive gradients.
+    """
+    if not grid.requires_grad and sink is None:
+        with torch.no_grad():
+            return _Trilinear.apply(grid, coords, None)
+    if sink is not None and not grid.requires_grad:
+        grid = grid.detach().requires_grad_(True)
+    return _Trilinear.apply(grid, coords, sink)

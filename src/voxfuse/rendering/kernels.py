@@ -1,0 +1,160 @@
+"""Numba CPU kernels for the hot path: trilinear lookup (forward and scatter backward) and ray
+marching through an occupancy grid. Each has a plain PyTorch/NumPy reference in the module that
+uses it, and tests compare the two. Kernels compile on first call (cached on disk), never at import.
+
+Grids are channels-last ``[X, Y, Z, C]`` float arrays with values on vertices; coordinates are
+continuous vertex coordinates (see :func:`voxfuse.conventions.grid_vertex_coords`).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True)
+
+
+@nb.njit(inline="always")
+def _corner(u, n):
+    """Lower vertex index and fraction for coordinate ``u`` clamped into ``[0, n - 1]``."""
+    if u < 0.0:
+        u = 0.0
+    hi = n - 1
+    if u > hi:
+        u = hi
+    i0 = int(np.floor(u))
+    if i0 > hi - 1:
+        i0 = hi - 1
+    if i0 < 0:
+        i0 = 0
+    return i0, u - i0
+
+
+@nb.njit(parallel=True, **_JIT)
+def trilinear_forward(grid, coords, out):
+    """``out[n] = sum_corners w_c grid[corner]`` with ``w = prod (f or 1 - f)`` per axis."""
+    nx, ny, nz, nc = grid.shape
+    for n in nb.prange(coords.shape[0]):
+        i, fx = _corner(coords[n, 0], nx)
+        j, fy = _corner(coords[n, 1], ny)
+        k, fz = _corner(coords[n, 2], nz)
+        gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+        w000, w001, w010, w011 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
+        w100, w101, w110, w111 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+        for c in range(nc):
+            out[n, c] = (
+                w000 * grid[i, j, k, c] + w001 * grid[i, j, k + 1, c]
+                + w010 * grid[i, j + 1, k, c] + w011 * grid[i, j + 1, k + 1, c]
+                + w100 * grid[i + 1, j, k, c] + w101 * grid[i + 1, j, k + 1, c]
+                + w110 * grid[i + 1, j + 1, k, c] + w111 * grid[i + 1, j + 1, k + 1, c]
+            )
+
+
+@nb.njit(**_JIT)
+def trilinear_backward(grad_out, coords, grad_grid, touched):
+    """Scatter ``grad_out`` into ``grad_grid`` with the forward weights (serial: no write races).
+
+    ``touched[i, j, k]`` is set to 1 for every vertex that received a gradient, so an optimiser
+    can update (and re-zero) only those.
+    """
+    nx, ny, nz, nc = grad_grid.shape
+    for n in range(coords.shape[0]):
+        i, fx = _corner(coords[n, 0], nx)
+        j, fy = _corner(coords[n, 1], ny)
+        k, fz = _corner(coords[n, 2], nz)
+        gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+        for di in range(2):
+            wx = fx if di else gx
+            for dj in range(2):
+                wy = fy if dj else gy
+                for dk in range(2):
+                    w = wx * wy * (fz if dk else gz)
+                    touched[i + di, j + dj, k + dk] = 1
+                    for c in range(nc):
+                        grad_grid[i + di, j + dj, k + dk, c] += w * grad_out[n, c]
+
+
+@nb.njit(**_JIT)
+def _ray_box(ox, oy, oz, dx, dy, dz, lo, hi):
+    """Entry and exit distances of a ray through the box [lo, hi] (slab method)."""
+    t0, t1 = -1e30, 1e30
+    o = (ox, oy, oz)
+    d = (dx, dy, dz)
+    for a in range(3):
+        if abs(d[a]) < 1e-12:
+            if o[a] < lo[a] or o[a] > hi[a]:
+                return 1.0, 0.0
+        else:
+            ta = (lo[a] - o[a]) / d[a]
+            tb = (hi[a] - o[a]) / d[a]
+            if ta > tb:
+                ta, tb = tb, ta
+            t0 = max(t0, ta)
+            t1 = min(t1, tb)
+    return t0, t1
+
+
+@nb.njit(**_JIT)
+def _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, out_t, write, base):
+    """March ray ``r``; count samples (write=False) or store their t from index ``base``."""
+    ox, oy, oz = origins[r, 0], origins[r, 1], origins[r, 2]
+    dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+    t0, t1 = _ray_box(ox, oy, oz, dx, dy, dz, lo, hi)
+    t0 = max(t0, near)
+    t1 = min(t1, far)
+    count = 0
+    if t1 <= t0:
+        return 0
+    gx, gy, gz = occ.shape
+    # Samples sit on a per-ray lattice t = near + (m + offset) * step, so neighbouring rays agree.
+    m = int(np.ceil((t0 - near) / step - offsets[r]))
+    while True:
+        t = near + (m + offsets[r]) * step
+        if t > t1:
+            break
+        if t >= t0:
+            ci = int((ox + t * dx - lo[0]) / cell[0])
+            cj = int((oy + t * dy - lo[1]) / cell[1])
+            ck = int((oz + t * dz - lo[2]) / cell[2])
+            ci = min(max(ci, 0), gx - 1)
+            cj = min(max(cj, 0), gy - 1)
+            ck = min(max(ck, 0), gz - 1)
+            if occ[ci, cj, ck]:
+                if write:
+                    out_t[base + count] = t
+                count += 1
+        m += 1
+    return count
+
+
+@nb.njit(parallel=True, **_JIT)
+def march_count(origins, dirs, offsets, lo, hi, occ, cell, step, near, far, counts):
+    dummy = np.empty(0, np.float32)
+    for r in nb.prange(origins.shape[0]):
+        counts[r] = _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, dummy, False, 0)
+
+
+@nb.njit(parallel=True, **_JIT)
+def march_fill(origins, dirs, offsets, lo, hi, occ, cell, step, near, far, starts, out_t):
+    for r in nb.prange(origins.shape[0]):
+        _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, out_t, True, starts[r])
+
+
+@nb.njit(parallel=True, **_JIT)
+def adam_update_rows(param, grad, m, v, rows, lr, beta1, beta2, eps, bc1, bc2):
+    """Adam on the listed rows of ``[V, C]`` arrays, then zero their gradient.
+
+    ``m = b1 m + (1 - b1) g``; ``v = b2 v + (1 - b2) g^2``;
+    ``p -= lr[c] * (m / bc1) / (sqrt(v / bc2) + eps)`` with ``bc = 1 - b^step``.
+    """
+    nc = param.shape[1]
+    for q in nb.prange(rows.shape[0]):
+        r = rows[q]
+        for c in range(nc):
+            g = grad[r, c]
+            mm = beta1 * m[r, c] + (1.0 - beta1) * g
+            vv = beta2 * v[r, c] + (1.0 - beta2) * g * g
+            m[r, c] = mm
+            v[r, c] = vv
+            param[r, c] -= lr[c] * (mm / bc1) / (np.sqrt(vv / bc2) + eps)
+            grad[r, c] = 0.0

@@ -1,0 +1,76 @@
+"""Sampling along rays inside a box, skipping empty cells of an occupancy grid.
+
+Samples lie on the lattice ``t_m = near + (m + offset) * step`` (one offset per ray, random in
+training to avoid banding, 0.5 at evaluation); a sample is kept when ``t_m`` is inside the box,
+inside ``[near, far]`` and its cell is occupied. Each sample stands for an interval ``delta = step``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..types import Rays, Samples
+from . import kernels
+
+
+def _f32(a) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(a, dtype=np.float32))
+
+
+def march_rays(
+    rays: Rays,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    occupancy: np.ndarray,
+    step: float,
+    near: float = 0.0,
+    far: float = 1e10,
+    offsets: np.ndarray | None = None,
+) -> Samples:
+    """Fast sampler (numba). ``occupancy`` is a bool ``[Gx, Gy, Gz]`` grid of cells over [lo, hi]."""
+    origins = _f32(rays.origins.numpy())
+    dirs = _f32(rays.dirs.numpy())
+    n = origins.shape[0]
+    offs = np.full(n, 0.5, np.float32) if offsets is None else _f32(offsets)
+    lo32, hi32 = _f32(lo), _f32(hi)
+    cell = _f32((np.asarray(hi) - np.asarray(lo)) / np.array(occupancy.shape))
+    occ = np.ascontiguousarray(occupancy, dtype=np.bool_)
+    counts = np.empty(n, np.int64)
+    args = (origins, dirs, offs, lo32, hi32, occ, cell, np.float32(step), np.float32(near), np.float32(far))
+    kernels.march_count(*args, counts)
+    starts = np.zeros(n, np.int64)
+    np.cumsum(counts[:-1], out=starts[1:])
+    t = np.empty(int(counts.sum()), np.float32)
+    kernels.march_fill(*args, starts, t)
+    return _make_samples(rays, torch.from_numpy(t), torch.from_numpy(np.repeat(np.arange(n), counts)), step)
+
+
+def march_rays_reference(rays, lo, hi, occupancy, step, near=0.0, far=1e10, offsets=None) -> Samples:
+    """Obvious version of :func:`march_rays`: every lattice point of every ray, then masks."""
+    o, d = rays.origins.double().numpy(), rays.dirs.double().numpy()
+    n = o.shape[0]
+    offs = np.full(n, 0.5) if offsets is None else np.asarray(offsets, np.float64)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta, tb = (lo - o) / d, (hi - o) / d
+    t0 = np.maximum(np.nanmax(np.minimum(ta, tb), axis=1), near)
+    t1 = np.minimum(np.nanmin(np.maximum(ta, tb), axis=1), far)
+    m_max = int(np.ceil((np.nanmax(t1[np.isfinite(t1)], initial=near) - near) / step)) + 2
+    ts, ids = [], []
+    cell = (hi - lo) / np.array(occupancy.shape)
+    for r in range(n):
+        t = near + (np.arange(m_max) + offs[r]) * step
+        keep = (t >= t0[r]) & (t <= t1[r])
+        p = o[r] + t[:, None] * d[r]
+        c = np.clip(((p - lo) / cell).astype(np.int64), 0, np.array(occupancy.shape) - 1)
+        keep &= occupancy[c[:, 0], c[:, 1], c[:, 2]]
+        ts.append(t[keep])
+        ids.append(np.full(int(keep.sum()), r))
+    t = torch.from_numpy(np.concatenate(ts).astype(np.float32))
+    return _make_samples(rays, t, torch.from_numpy(np.concatenate(ids).astype(np.int64)), step)
+
+
+def _make_samples(rays: Rays, t: torch.Tensor, ray_ids: torch.Tensor, step: float) -> Samples:
+    positions = rays.origins[ray_ids] + t[:, None] * rays.dirs[ray_ids]
+    return Samples(positions, t, torch.full_like(t, step), ray_ids, len(rays))

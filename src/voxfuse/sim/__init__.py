@@ -1,0 +1,1 @@
+"""Simulated captures (the demo's procedural scene; mesh-based simulation comes later)."""

@@ -1,0 +1,1 @@
+"""Per-scene fitting: configuration, losses, the sparse optimiser, checkpoints and the loop."""

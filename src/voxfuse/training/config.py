@@ -1,0 +1,78 @@
+"""Training configuration: one flat dataclass per component, named presets, JSON round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..fields.voxel_field import GridConfig
+
+
+@dataclass
+class TrainConfig:
+    """The per-scene fitting loop. ``progress = max(iter / iters, seconds / max_seconds)`` drives
+    every schedule (learning-rate decay, grid growth), so a time budget and an iteration budget
+    behave alike; only an iteration budget is bit-for-bit deterministic under a seed."""
+
+    iters: int = 20000
+    max_seconds: float | None = None
+    batch_rays: int = 8192
+    lr_density: float = 0.1
+    lr_features: float = 0.1
+    lr_decoder: float = 1e-3
+    lr_background: float = 1e-2
+    lr_final_ratio: float = 0.1  # exponential decay to this fraction at progress 1
+    depth_weight: float = 0.1  # L1 on z-depth in metres, where the capture has depth
+    grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows
+    tighten_alpha: float = 1e-3  # box tightened at the first growth to cells above this opacity
+    occupancy_every: int = 16
+    occupancy_alpha: float = 1e-5
+    # Coarse phase (before the first growth): every sample is kept and the MLP is off; after it,
+    # samples below this compositing weight are skipped.
+    weight_threshold: float = 1e-4
+    background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned
+    seed: int = 0
+    checkpoint_every_s: float = 15.0
+
+
+@dataclass
+class RunConfig:
+    """Everything a run needs, saved as ``config.json`` beside it."""
+
+    capture: str = ""
+    format: str | None = None
+    downscale: int = 1
+    bbox: tuple[float, ...] | None = None  # lo_x lo_y lo_z hi_x hi_y hi_z
+    train: TrainConfig = field(default_factory=TrainConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunConfig":
+        train = TrainConfig(**{**d.get("train", {}), "grow_at": tuple(d.get("train", {}).get("grow_at", ()))})
+        grid = GridConfig(**d.get("grid", {}))
+        rest = {k: v for k, v in d.items() if k not in ("train", "grid")}
+        if rest.get("bbox") is not None:
+            rest["bbox"] = tuple(rest["bbox"])
+        return cls(train=train, grid=grid, **rest)
+
+
+#: Named presets: overrides applied to the defaults.
+PRESETS: dict[str, dict] = {
+    "default": {},
+    # Small grids and batches for the demo and tests: a tiny scene in seconds.
+    "tiny": {
+        "train": {"batch_rays": 2048, "iters": 600},
+        "grid": {"n_voxels_start": 24**3, "n_voxels_end": 48**3, "mlp_width": 32, "mlp_layers": 1},
+    },
+}
+
+
+def preset(name: str) -> RunConfig:
+    over = PRESETS[name]
+    cfg = RunConfig()
+    cfg.train = dataclasses.replace(cfg.train, **over.get("train", {}))
+    cfg.grid = dataclasses.replace(cfg.grid, **over.get("grid", {}))
+    return cfg

@@ -1,0 +1,77 @@
+"""A fitted scene: the field plus what rendering it needs (background, occupancy, settings).
+
+This is what a run folder holds and what eval, render and the viewer use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..fields.voxel_field import VoxelField
+from ..rendering.render import RenderSettings, render_chunked
+from ..rendering.rays import camera_dirs
+from ..types import Rays, RenderOutput
+from .checkpoint import load_checkpoint
+from .config import RunConfig
+
+
+@dataclass
+class Background:
+    """Colour behind the field: fixed, or learned as ``sigmoid(logits)``."""
+
+    logits: torch.Tensor
+    learned: bool
+
+    @classmethod
+    def fixed(cls, rgb) -> "Background":
+        rgb = torch.as_tensor(np.clip(np.asarray(rgb, np.float64), 1e-4, 1 - 1e-4), dtype=torch.float32)
+        return cls(torch.logit(rgb), learned=False)
+
+    @classmethod
+    def trainable(cls) -> "Background":
+        return cls(torch.zeros(3, requires_grad=True), learned=True)
+
+    def rgb(self) -> torch.Tensor:
+        return torch.sigmoid(self.logits)
+
+
+@dataclass
+class FittedScene:
+    field: VoxelField
+    background: Background
+    occupancy: np.ndarray
+    settings: RenderSettings
+
+    def render_rays(self, rays: Rays) -> RenderOutput:
+        return render_chunked(self.field, rays, self.occupancy, self.background.rgb().detach(), self.settings)
+
+    def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None):
+        """Render one camera: rgb ``[H, W, 3]``, z-depth ``[H, W]`` (of the visible surface,
+        ``sum w t / sum w`` converted to z; 0 where opacity < 0.5) and opacity ``[H, W]``."""
+        d_cam = camera_dirs(intrinsics, height, width, distortion).reshape(-1, 3)
+        pose = np.asarray(world_from_cam, np.float64)
+        d_world = torch.from_numpy((d_cam @ pose[:3, :3].T).astype(np.float32))
+        origins = torch.from_numpy(np.broadcast_to(pose[:3, 3], d_cam.shape).astype(np.float32))
+        out = self.render_rays(Rays(origins, d_world, torch.from_numpy(d_cam[:, 2].astype(np.float32))))
+        opacity = out.opacity.numpy()
+        t = out.depth.numpy() / np.maximum(opacity, 1e-6)
+        z = np.where(opacity >= 0.5, t * d_cam[:, 2], 0.0)
+        return (
+            out.rgb.numpy().reshape(height, width, 3),
+            z.reshape(height, width).astype(np.float32),
+            opacity.reshape(height, width),
+        )
+
+
+def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
+    """Load the latest checkpoint of a run folder: the scene, its config and the raw state."""
+    state = load_checkpoint(run_dir)
+    cfg = RunConfig.from_dict(state["config"])
+    field = VoxelField.from_state(cfg.grid, state["field"])
+    bg = Background(state["background"]["logits"], state["background"]["learned"])
+    settings = RenderSettings(weight_threshold=cfg.train.weight_threshold)
+    return FittedScene(field, bg, state["occupancy"], settings), cfg, state

@@ -1,0 +1,278 @@
+"""The per-scene fitting loop: random rays from the training frames, the two-pass renderer, the
+photometric (+ depth) loss, lazy Adam on the grids and dense Adam on the decoder, coarse-to-fine
+growth with box tightening, occupancy refresh, time/iteration budgets and atomic checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..conventions import z_from_t
+from ..fields.bounds import scene_bounds
+from ..fields.voxel_field import VoxelField
+from ..rendering.rays import capture_rays
+from ..rendering.render import RenderSettings, render_rays
+from ..types import Capture, Rays
+from .checkpoint import save_checkpoint
+from .config import RunConfig
+from .losses import depth_l1_loss, photometric_loss, psnr_from_mse
+from .optim import SparseGridAdam
+from .scene import Background, FittedScene
+
+BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
+
+
+@dataclass
+class TrainRays:
+    """Every training pixel as a ray with its targets (flat over frames)."""
+
+    rays: Rays
+    rgb: torch.Tensor
+    depth: torch.Tensor | None
+
+    @classmethod
+    def from_capture(cls, capture: Capture, indices) -> "TrainRays":
+        rays = capture_rays(capture, indices)
+        rgb = torch.from_numpy(np.ascontiguousarray(capture.images[indices].reshape(-1, 3), dtype=np.float32))
+        depth = None
+        if capture.depths is not None:
+            depth = torch.from_numpy(np.ascontiguousarray(capture.depths[indices].reshape(-1), dtype=np.float32))
+        return cls(rays, rgb, depth)
+
+
+@dataclass
+class TrainState:
+    scene: FittedScene
+    opt_density: SparseGridAdam
+    opt_features: SparseGridAdam
+    opt_dense: torch.optim.Adam
+    rng: np.random.Generator
+    it: int = 0
+    seconds: float = 0.0
+    grown: int = 0
+    history: list | None = None
+
+
+def _dense_optimiser(cfg: RunConfig, field: VoxelField, bg: Background) -> torch.optim.Adam:
+    groups = [{"params": list(field.mlp.parameters()), "lr": cfg.train.lr_decoder, "name": "decoder"}]
+    if bg.learned:
+        groups.append({"params": [bg.logits], "lr": cfg.train.lr_background, "name": "background"})
+    for g in groups:
+        g["initial_lr"] = g["lr"]
+    return torch.optim.Adam(groups, betas=(0.9, 0.99))
+
+
+def _grid_optimisers(cfg: RunConfig, field: VoxelField) -> tuple[SparseGridAdam, SparseGridAdam]:
+    return (
+        SparseGridAdam(field.density, field.density_sink, cfg.train.lr_density),
+        SparseGridAdam(field.features, field.feature_sink, cfg.train.lr_features),
+    )
+
+
+def initial_state(capture: Capture, cfg: RunConfig) -> TrainState:
+    train_idx = capture.splits["train"]
+    bounds = np.asarray(cfg.bbox, np.float64).reshape(2, 3) if cfg.bbox else scene_bounds(capture, train_idx)
+    field = VoxelField.create(cfg.grid, bounds[0], bounds[1], seed=cfg.train.seed)
+    field.use_decoder = False  # coarse phase
+    mode = cfg.train.background
+    if mode == "auto":
+        mode = "fixed" if capture.background is not None else "learned"
+    bg = {
+        "fixed": lambda: Background.fixed(capture.background),
+        "white": lambda: Background.fixed((1.0, 1.0, 1.0)),
+        "black": lambda: Background.fixed((0.0, 0.0, 0.0)),
+        "learned": Background.trainable,
+    }[mode]()
+    scene = FittedScene(field, bg, field.occupancy(0.0), RenderSettings(weight_threshold=0.0))
+    opt_d, opt_f = _grid_optimisers(cfg, field)
+    return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(cfg.train.seed), history=[])
+
+
+def state_dict(state: TrainState, cfg: RunConfig) -> dict:
+    s = state.scene
+    return {
+        "config": cfg.to_dict(),
+        "field": s.field.state(),
+        "background": {"logits": s.background.logits.detach().clone(), "learned": s.background.learned},
+        "occupancy": s.occupancy.copy(),
+        "opt_density": state.opt_density.state(),
+        "opt_features": state.opt_features.state(),
+        "opt_dense": state.opt_dense.state_dict(),
+        "rng": state.rng.bit_generator.state,
+        "it": state.it,
+        "seconds": state.seconds,
+        "grown": state.grown,
+        "history": state.history,
+    }
+
+
+def restore_state(saved: dict, cfg: RunConfig) -> TrainState:
+    field = VoxelField.from_state(cfg.grid, saved["field"])
+    bg = Background(saved["background"]["logits"].clone().requires_grad_(saved["background"]["learned"]), saved["background"]["learned"])
+    threshold = cfg.train.weight_threshold if saved["grown"] else 0.0
+    scene = FittedScene(field, bg, saved["occupancy"], RenderSettings(weight_threshold=threshold))
+    opt_d, opt_f = _grid_optimisers(cfg, field)
+    opt_d.load_state(saved["opt_density"])
+    opt_f.load_state(saved["opt_features"])
+    opt_dense = _dense_optimiser(cfg, field, bg)
+    opt_dense.load_state_dict(saved["opt_dense"])
+    rng = np.random.default_rng()
+    rng.bit_generator.state = saved["rng"]
+    return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"])
+
+
+def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
+    """``max(it / iters, seconds / max_seconds)``: the fraction of the budget used."""
+    p = it / max(1, cfg.train.iters)
+    if cfg.train.max_seconds:
+        p = max(p, seconds / cfg.train.max_seconds)
+    return p
+
+
+def tightened_box(field: VoxelField, alpha: float) -> np.ndarray | None:
+    """The box of cells whose opacity exceeds ``alpha``, padded by BORDER_VOXELS; None if empty."""
+    occ = field.occupancy(alpha)
+    if not occ.any():
+        return None
+    idx = np.argwhere(occ)
+    lo = field.lo + (idx.min(0) - BORDER_VOXELS) * field.voxel_size
+    hi = field.lo + (idx.max(0) + 1 + BORDER_VOXELS) * field.voxel_size
+    return np.stack([np.maximum(lo, field.lo), np.minimum(hi, field.hi)])
+
+
+def grow(state: TrainState, cfg: RunConfig) -> None:
+    """Move the field to the next, finer grid (tightening the box at the first growth)."""
+    state.grown += 1
+    g, t = cfg.grid, cfg.train
+    n_voxels = int(g.n_voxels_start * (g.n_voxels_end / g.n_voxels_start) ** (state.grown / len(t.grow_at)))
+    old = state.scene.field
+    box = tightened_box(old, t.tighten_alpha) if state.grown == 1 else None
+    if box is None:
+        box = np.stack([old.lo, old.hi])
+    field = old.resampled(box[0], box[1], n_voxels)
+    field.use_decoder = True
+    state.scene.field = field
+    state.scene.settings = RenderSettings(weight_threshold=t.weight_threshold)
+    state.scene.occupancy = field.occupancy(t.occupancy_alpha)
+    state.opt_density, state.opt_features = _grid_optimisers(cfg, field)
+    state.opt_density.step_count = state.opt_features.step_count = state.it
+
+
+def train_step(state: TrainState, data: TrainRays, cfg: RunConfig, lr_scale: float) -> tuple[float, float]:
+    """One iteration; returns (loss, photometric MSE)."""
+    t = cfg.train
+    scene = state.scene
+    idx = torch.from_numpy(state.rng.integers(0, len(data.rays), t.batch_rays))
+    offsets = state.rng.random(t.batch_rays)
+    rays = data.rays[idx]
+    out = render_rays(scene.field, rays, scene.occupancy, scene.background.rgb(), scene.settings, offsets)
+    mse = photometric_loss(out.rgb, data.rgb[idx])
+    loss = mse
+    if data.depth is not None and t.depth_weight > 0:
+        loss = loss + t.depth_weight * depth_l1_loss(z_from_t(out.depth, rays.dir_z_cam), data.depth[idx])
+    state.opt_dense.zero_grad(set_to_none=True)
+    loss.backward()
+    state.opt_density.step(lr_scale)
+    state.opt_features.step(lr_scale)
+    for group in state.opt_dense.param_groups:
+        group["lr"] = group["initial_lr"] * lr_scale
+    state.opt_dense.step()
+    return float(loss.detach()), float(mse.detach())
+
+
+def fit(
+    capture: Capture,
+    cfg: RunConfig,
+    run_dir: Path,
+    resume_from: dict | None = None,
+    show_progress: bool | None = None,
+) -> dict:
+    """Fit a field to ``capture``'s training frames; write checkpoints, config and history to
+    ``run_dir``; return a summary. ``resume_from`` is a loaded checkpoint to continue from."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    torch.manual_seed(cfg.train.seed)
+    data = TrainRays.from_capture(capture, capture.splits["train"])
+    state = restore_state(resume_from, cfg) if resume_from else initial_state(capture, cfg)
+    t = cfg.train
+    start = time.perf_counter() - state.seconds
+    last_save = time.perf_counter()
+    bar = tqdm(total=1000, unit="‰", disable=show_progress is False or (show_progress is None and not sys.stderr.isatty()),
+               bar_format="{l_bar}{bar}| {elapsed}<{remaining} {postfix}", desc="train")
+    ema_mse, it_rate, rate_clock, rate_it = None, 0.0, time.perf_counter(), state.it
+    try:
+        while True:
+            state.seconds = time.perf_counter() - start
+            prog = progress_of(cfg, state.it, state.seconds)
+            if prog >= 1.0:
+                break
+            while state.grown < len(t.grow_at) and prog >= t.grow_at[state.grown]:
+                grow(state, cfg)
+            if state.it % t.occupancy_every == 0 and state.it > 0:
+                state.scene.occupancy = state.scene.field.occupancy(t.occupancy_alpha)
+            loss, mse = train_step(state, data, cfg, t.lr_final_ratio**prog)
+            state.it += 1
+            ema_mse = mse if ema_mse is None else 0.9 * ema_mse + 0.1 * mse
+            if state.it % 25 == 0:
+                now = time.perf_counter()
+                it_rate = (state.it - rate_it) / max(now - rate_clock, 1e-9)
+                rate_clock, rate_it = now, state.it
+                state.history.append({"it": state.it, "seconds": round(state.seconds, 3), "loss": loss, "psnr": psnr_from_mse(ema_mse)})
+                bar.n = int(min(prog, 1.0) * 1000)
+                bar.set_postfix_str(f"it {state.it} loss {loss:.4f} psnr {psnr_from_mse(ema_mse):.2f} {it_rate:.1f} it/s")
+            if time.perf_counter() - last_save >= t.checkpoint_every_s:
+                save_checkpoint(run_dir, state_dict(state, cfg))
+                last_save = time.perf_counter()
+    except KeyboardInterrupt:
+        state.seconds = time.perf_counter() - start
+        save_checkpoint(run_dir, state_dict(state, cfg))
+        bar.close()
+        raise
+    bar.n = 1000
+    bar.close()
+    save_checkpoint(run_dir, state_dict(state, cfg))
+    summary = {
+        "iterations": state.it,
+        "train_seconds": round(state.seconds, 2),
+        "train_psnr": round(psnr_from_mse(ema_mse), 3) if ema_mse is not None else None,
+        "grid_shape": list(state.scene.field.shape),
+        "bounds": [state.scene.field.lo.tolist(), state.scene.field.hi.tolist()],
+        "n_train_frames": int(len(capture.splits["train"])),
+    }
+    (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    (run_dir / "history.json").write_text(json.dumps(state.history))
+    _plot_history(state.history, run_dir / "loss.png")
+    return summary
+
+
+def _plot_history(history: list, path: Path) -> None:
+    """Training PSNR and loss against seconds, as a PNG."""
+    if not history:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sec = [h["seconds"] for h in history]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
+    a.plot(sec, [h["loss"] for h in history])
+    a.set_yscale("log")
+    a.set_xlabel("seconds")
+    a.set_ylabel("loss")
+    b.plot(sec, [h["psnr"] for h in history])
+    b.set_xlabel("seconds")
+    b.set_ylabel("train PSNR (dB, EMA)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
