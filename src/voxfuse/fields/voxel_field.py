@@ -30,8 +30,8 @@ from ..rendering.interp import GradSink, trilinear
 class GridConfig:
     """Voxel grid and decoder sizes."""
 
-    n_voxels_start: int = 64**3  # vertex budget of the first grid
-    n_voxels_end: int = 160**3  # vertex budget after coarse-to-fine growth
+    n_voxels_start: int = 32**3  # vertex budget of the first grid
+    n_voxels_end: int = 128**3  # vertex budget after coarse-to-fine growth
     n_features: int = 12
     alpha_init: float = 1e-4  # opacity of one sample step in an untrained grid
     step_ratio: float = 0.5  # sample spacing in voxels
@@ -114,9 +114,9 @@ class VoxelField:
     def rgb(self, positions: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """Colour in [0, 1] at ``[n, 3]`` points seen along unit directions ``[n, 3]`` -> ``[n, 3]``."""
         sink = self.feature_sink if torch.is_grad_enabled() else None
-        feat = trilinear(self.features, self._coords(positions), sink)
         if not self.use_decoder:
-            return torch.sigmoid(feat[:, :3])
+            return torch.sigmoid(trilinear(self.features, self._coords(positions), sink, channels=3))
+        feat = trilinear(self.features, self._coords(positions), sink)
         enc = positional_encoding(dirs, self.cfg.dir_freqs)
         return torch.sigmoid(feat[:, :3] + self.mlp(torch.cat([feat, enc], -1)))
 

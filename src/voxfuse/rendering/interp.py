@@ -56,10 +56,10 @@ def trilinear_reference(grid: torch.Tensor, coords: torch.Tensor) -> torch.Tenso
 
 class _Trilinear(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, grid: torch.Tensor, coords: torch.Tensor, sink: GradSink | None):
+    def forward(ctx, grid: torch.Tensor, coords: torch.Tensor, sink: GradSink | None, channels: int):
         g = grid.detach().numpy()
         c = np.ascontiguousarray(coords.detach().numpy(), dtype=g.dtype)
-        out = np.empty((c.shape[0], g.shape[3]), g.dtype)
+        out = np.empty((c.shape[0], channels), g.dtype)
         kernels.trilinear_forward(g, c, out)
         ctx.sink = sink
         ctx.grid_shape = g.shape
@@ -73,22 +73,26 @@ class _Trilinear(torch.autograd.Function):
         c = coords.numpy()
         if ctx.sink is not None:
             kernels.trilinear_backward(go.astype(ctx.sink.grad.dtype, copy=False), c, ctx.sink.grad, ctx.sink.touched)
-            return None, None, None
+            return None, None, None, None
         dense = np.zeros(ctx.grid_shape, go.dtype)
         touched = np.zeros(ctx.grid_shape[:3], np.uint8)
         kernels.trilinear_backward(go, c, dense, touched)
-        return torch.from_numpy(dense), None, None
+        return torch.from_numpy(dense), None, None, None
 
 
-def trilinear(grid: torch.Tensor, coords: torch.Tensor, sink: GradSink | None = None) -> torch.Tensor:
-    """Fast trilinear lookup (same maths as :func:`trilinear_reference`).
+def trilinear(
+    grid: torch.Tensor, coords: torch.Tensor, sink: GradSink | None = None, channels: int | None = None
+) -> torch.Tensor:
+    """Fast trilinear lookup (same maths as :func:`trilinear_reference`) of the first ``channels``
+    channels (all by default).
 
     With a ``sink``, the grid gradient is accumulated there (and ``grid.grad`` stays empty).
     The grid must be a contiguous CPU tensor; ``coords`` do not receive gradients.
     """
+    channels = grid.shape[-1] if channels is None else channels
     if not grid.requires_grad and sink is None:
         with torch.no_grad():
-            return _Trilinear.apply(grid, coords, None)
+            return _Trilinear.apply(grid, coords, None, channels)
     if sink is not None and not grid.requires_grad:
         grid = grid.detach().requires_grad_(True)
-    return _Trilinear.apply(grid, coords, sink)
+    return _Trilinear.apply(grid, coords, sink, channels)

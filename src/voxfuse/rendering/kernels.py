@@ -32,8 +32,10 @@ def _corner(u, n):
 
 @nb.njit(parallel=True, **_JIT)
 def trilinear_forward(grid, coords, out):
-    """``out[n] = sum_corners w_c grid[corner]`` with ``w = prod (f or 1 - f)`` per axis."""
-    nx, ny, nz, nc = grid.shape
+    """``out[n] = sum_corners w_c grid[corner]`` with ``w = prod (f or 1 - f)`` per axis, for the
+    first ``out.shape[1]`` channels of the grid."""
+    nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
+    nc = out.shape[1]
     for n in nb.prange(coords.shape[0]):
         i, fx = _corner(coords[n, 0], nx)
         j, fy = _corner(coords[n, 1], ny)
@@ -52,12 +54,14 @@ def trilinear_forward(grid, coords, out):
 
 @nb.njit(**_JIT)
 def trilinear_backward(grad_out, coords, grad_grid, touched):
-    """Scatter ``grad_out`` into ``grad_grid`` with the forward weights (serial: no write races).
+    """Scatter ``grad_out`` into the first ``grad_out.shape[1]`` channels of ``grad_grid`` with the
+    forward weights (serial: no write races).
 
     ``touched[i, j, k]`` is set to 1 for every vertex that received a gradient, so an optimiser
     can update (and re-zero) only those.
     """
-    nx, ny, nz, nc = grad_grid.shape
+    nx, ny, nz = grad_grid.shape[0], grad_grid.shape[1], grad_grid.shape[2]
+    nc = grad_out.shape[1]
     for n in range(coords.shape[0]):
         i, fx = _corner(coords[n, 0], nx)
         j, fy = _corner(coords[n, 1], ny)

@@ -16,19 +16,21 @@ class TrainConfig:
 
     iters: int = 20000
     max_seconds: float | None = None
-    batch_rays: int = 8192
-    lr_density: float = 0.1
+    batch_rays: int = 4096
+    lr_density: float = 0.3
     lr_features: float = 0.1
     lr_decoder: float = 1e-3
     lr_background: float = 1e-2
     lr_final_ratio: float = 0.1  # exponential decay to this fraction at progress 1
     depth_weight: float = 0.1  # L1 on z-depth in metres, where the capture has depth
+    entropy_weight: float = 0.01  # opacity entropy per ray (0 or 1, not in between)
     grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows
-    tighten_alpha: float = 1e-3  # box tightened at the first growth to cells above this opacity
+    tighten_alpha: float = 1e-3  # at each growth the box shrinks to cells above this step opacity
     occupancy_every: int = 16
-    occupancy_alpha: float = 1e-5
-    # Coarse phase (before the first growth): every sample is kept and the MLP is off; after it,
-    # samples below this compositing weight are skipped.
+    # Coarse phase (before the first growth): every cell is sampled, every sample kept, the MLP off.
+    # After it: cells whose step opacity is below occupancy_alpha are skipped, and so are samples
+    # whose compositing weight is below weight_threshold.
+    occupancy_alpha: float = 1e-3
     weight_threshold: float = 1e-4
     background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned
     seed: int = 0

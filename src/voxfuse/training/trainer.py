@@ -24,7 +24,7 @@ from ..rendering.render import RenderSettings, render_rays
 from ..types import Capture, Rays
 from .checkpoint import save_checkpoint
 from .config import RunConfig
-from .losses import depth_l1_loss, photometric_loss, psnr_from_mse
+from .losses import depth_l1_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
 from .scene import Background, FittedScene
 
@@ -150,12 +150,12 @@ def tightened_box(field: VoxelField, alpha: float) -> np.ndarray | None:
 
 
 def grow(state: TrainState, cfg: RunConfig) -> None:
-    """Move the field to the next, finer grid (tightening the box at the first growth)."""
+    """Move the field to the next, finer grid, on the box of its occupied cells (which only shrinks)."""
     state.grown += 1
     g, t = cfg.grid, cfg.train
     n_voxels = int(g.n_voxels_start * (g.n_voxels_end / g.n_voxels_start) ** (state.grown / len(t.grow_at)))
     old = state.scene.field
-    box = tightened_box(old, t.tighten_alpha) if state.grown == 1 else None
+    box = tightened_box(old, t.tighten_alpha)
     if box is None:
         box = np.stack([old.lo, old.hi])
     field = old.resampled(box[0], box[1], n_voxels)
@@ -177,6 +177,8 @@ def train_step(state: TrainState, data: TrainRays, cfg: RunConfig, lr_scale: flo
     out = render_rays(scene.field, rays, scene.occupancy, scene.background.rgb(), scene.settings, offsets)
     mse = photometric_loss(out.rgb, data.rgb[idx])
     loss = mse
+    if t.entropy_weight > 0:
+        loss = loss + t.entropy_weight * opacity_entropy_loss(out.opacity)
     if data.depth is not None and t.depth_weight > 0:
         loss = loss + t.depth_weight * depth_l1_loss(z_from_t(out.depth, rays.dir_z_cam), data.depth[idx])
     state.opt_dense.zero_grad(set_to_none=True)
@@ -218,7 +220,7 @@ def fit(
                 break
             while state.grown < len(t.grow_at) and prog >= t.grow_at[state.grown]:
                 grow(state, cfg)
-            if state.it % t.occupancy_every == 0 and state.it > 0:
+            if state.grown and state.it % t.occupancy_every == 0:
                 state.scene.occupancy = state.scene.field.occupancy(t.occupancy_alpha)
             loss, mse = train_step(state, data, cfg, t.lr_final_ratio**prog)
             state.it += 1
