@@ -22,7 +22,7 @@ def add_parser(sub, name: str) -> None:
 def run(args) -> int:
     m = evaluate_run(args.run_dir)
     line = f"{m['n_images']} test images: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, MAE {m['mae']:.4f}"
-    if "depth_mae_m" in m:
+    if m.get("depth_mae_m") is not None:
         line += f", depth MAE {m['depth_mae_m'] * 100:.1f} cm (RMSE {m['depth_rmse_m'] * 100:.1f} cm)"
     print(line + f"; {m['render_seconds_per_image'] * 1000:.0f} ms per image -> {args.run_dir / 'metrics.json'}")
     return 0

@@ -38,7 +38,9 @@ def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", pr
         per_image.append(m)
         renders.append((m["name"], rgb, capture.images[i], z))
     keys = [k for k in per_image[0] if k != "name"]
-    means = {k: float(np.nanmean([m[k] for m in per_image])) for k in keys}
+    means = {k: _mean_or_none([m[k] for m in per_image]) for k in keys}
+    for m in per_image:
+        m.update({k: None for k, v in m.items() if isinstance(v, float) and not np.isfinite(v)})
     # PSNR of the mean MSE is also common; we report the mean of per-image PSNR (NeRF convention).
     metrics = {
         **means,
@@ -50,6 +52,12 @@ def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", pr
         "per_image": per_image,
     }
     return metrics, renders
+
+
+def _mean_or_none(values) -> float | None:
+    """Mean over the finite values; None (JSON null) when there are none."""
+    finite = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
 
 
 def contact_sheet(renders, path: Path, rows: int = CONTACT_SHEET_ROWS) -> None:

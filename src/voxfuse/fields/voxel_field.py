@@ -1,7 +1,8 @@
 """A DeepVoxels/DirectVoxGO-style field: a dense density grid, a feature grid and an MLP decoder.
 
-* Density: ``sigma(x) = softplus(D(x) + b) / s`` (per scene unit), ``D`` trilinear in the density
-  grid, ``s`` the voxel size and ``b`` a shift chosen so that an untrained grid has opacity
+* Density: ``sigma(x) = softplus(D(x) + b) / u`` (per scene unit), ``D`` trilinear in the density
+  grid, ``u`` the voxel size of the first grid (kept when the grid is refined, so refining does
+  not change the density) and ``b`` a shift chosen so that an untrained grid has opacity
   ``alpha_init`` over one sample step (DirectVoxGO's density shift).
 * Colour: ``c(x, d) = sigmoid(F(x)[:3] + MLP(F(x), gamma(d)))``, ``F`` trilinear in the feature
   grid, ``gamma`` the positional encoding of the unit view direction. The MLP's last layer starts
@@ -51,11 +52,15 @@ def box_shape(lo: np.ndarray, hi: np.ndarray, n_voxels: int) -> tuple[tuple[int,
 class VoxelField:
     """Grids (as channels-last tensors) plus the decoder; gradients for the grids go to sinks."""
 
-    def __init__(self, cfg: GridConfig, lo, hi, density: torch.Tensor, features: torch.Tensor, mlp: nn.Module):
+    def __init__(
+        self, cfg: GridConfig, lo, hi, density: torch.Tensor, features: torch.Tensor, mlp: nn.Module,
+        density_unit: float | None = None,
+    ):
         self.cfg = cfg
         self.lo = np.asarray(lo, np.float64)
         self.voxel_size = float((np.asarray(hi) - self.lo)[0] / (density.shape[0] - 1))
         self.hi = self.lo + self.voxel_size * (np.array(density.shape[:3]) - 1)
+        self.density_unit = float(density_unit or self.voxel_size)
         self.density = density.contiguous()
         self.features = features.contiguous()
         self.mlp = mlp
@@ -88,7 +93,7 @@ class VoxelField:
         with torch.no_grad():
             dens = trilinear(self.density, coords).reshape(*shape, 1)
             feats = trilinear(self.features, coords).reshape(*shape, -1)
-        field = VoxelField(self.cfg, lo, lo + voxel * (np.array(shape) - 1), dens, feats, self.mlp)
+        field = VoxelField(self.cfg, lo, lo + voxel * (np.array(shape) - 1), dens, feats, self.mlp, self.density_unit)
         field.use_decoder = self.use_decoder
         return field
 
@@ -109,7 +114,7 @@ class VoxelField:
         """Density per scene unit at ``[n, 3]`` points -> ``[n]``."""
         sink = self.density_sink if torch.is_grad_enabled() else None
         raw = trilinear(self.density, self._coords(positions), sink)[:, 0]
-        return nn.functional.softplus(raw + self.shift) / self.voxel_size
+        return nn.functional.softplus(raw + self.shift) / self.density_unit
 
     def rgb(self, positions: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """Colour in [0, 1] at ``[n, 3]`` points seen along unit directions ``[n, 3]`` -> ``[n, 3]``."""
@@ -127,7 +132,7 @@ class VoxelField:
         so a cell marked empty holds no sample above the threshold.
         """
         raw = self.density[..., 0].numpy()
-        s = np.logaddexp(0.0, raw + self.shift) * self.cfg.step_ratio  # sigma * step
+        s = np.logaddexp(0.0, raw + self.shift) * (self.step / self.density_unit)  # sigma * step
         alpha = -np.expm1(-s)
         hot = alpha > alpha_threshold
         occ = np.zeros(tuple(n - 1 for n in hot.shape), bool)
@@ -146,13 +151,14 @@ class VoxelField:
             "features": self.features,
             "mlp": self.mlp.state_dict(),
             "use_decoder": self.use_decoder,
+            "density_unit": self.density_unit,
         }
 
     @classmethod
     def from_state(cls, cfg: GridConfig, state: dict) -> "VoxelField":
         mlp = make_decoder(cfg, torch.Generator().manual_seed(0))
         mlp.load_state_dict(state["mlp"])
-        field = cls(cfg, state["lo"], state["hi"], state["density"], state["features"], mlp)
+        field = cls(cfg, state["lo"], state["hi"], state["density"], state["features"], mlp, state["density_unit"])
         field.use_decoder = bool(state.get("use_decoder", True))
         return field
 

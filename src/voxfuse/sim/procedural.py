@@ -76,7 +76,7 @@ def cast(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     color = np.tile(SKY, (len(origins), 1))
     normal = np.zeros_like(origins)
     t, n, p = _hit_floor(origins, dirs)
-    checker = ((np.floor(p[:, 0] * 4) + np.floor(p[:, 1] * 4)) % 2 == 0)[:, None]
+    checker = ((np.floor(p[:, 0] * 2) + np.floor(p[:, 1] * 2)) % 2 == 0)[:, None]
     floor_col = np.where(checker, 0.9, 0.35) * np.ones(3)
     hit = t < t_best
     t_best[hit], color[hit], normal[hit] = t[hit], floor_col[hit], n[hit]

@@ -20,7 +20,7 @@ class TrainConfig:
     lr_density: float = 0.3
     lr_features: float = 0.1
     lr_decoder: float = 1e-3
-    lr_background: float = 1e-2
+    lr_background: float = 0.1
     lr_final_ratio: float = 0.1  # exponential decay to this fraction at progress 1
     depth_weight: float = 0.1  # L1 on z-depth in metres, where the capture has depth
     entropy_weight: float = 0.01  # opacity entropy per ray (0 or 1, not in between)

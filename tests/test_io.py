@@ -1,0 +1,118 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from conftest import requires_shared, shared_data, write_7scenes, write_blender
+from voxfuse.errors import VoxfuseError
+from voxfuse.io import detect_format, load_capture
+
+
+def test_blender_fixture(tmp_path):
+    folder = write_blender(tmp_path / "bl", n=3, size=8)
+    cap = load_capture(folder)
+    assert detect_format(folder) == "blender"
+    assert cap.images.shape == (6, 8, 8, 3)
+    assert set(cap.splits) == {"train", "test"} and len(cap.splits["test"]) == 3
+    np.testing.assert_allclose(cap.images[0, 0, 0], [1, 0, 0])  # opaque red
+    np.testing.assert_allclose(cap.images[0, 0, -1], [1, 1, 1])  # transparent -> white
+    assert cap.intrinsics[0, 0] == pytest.approx(4.0 / np.tan(0.4))
+    meta = json.loads((folder / "transforms_train.json").read_text())
+    gl = np.array(meta["frames"][0]["transform_matrix"])
+    np.testing.assert_allclose(cap.world_from_cam[0][:3, 2], -gl[:3, 2])  # OpenCV z = -OpenGL z
+
+
+def test_blender_downscale_is_consistent(tmp_path):
+    folder = write_blender(tmp_path / "bl", n=2, size=8)
+    full, half = load_capture(folder), load_capture(folder, downscale=2)
+    assert half.images.shape[1:3] == (4, 4)
+    np.testing.assert_allclose(half.intrinsics, full.intrinsics / 2)
+
+
+def test_nerfstudio_round_trip(nerfstudio_dir, tiny_capture):
+    cap = load_capture(nerfstudio_dir)
+    assert detect_format(nerfstudio_dir) == "nerfstudio"
+    np.testing.assert_allclose(cap.world_from_cam, tiny_capture.world_from_cam, atol=1e-12)
+    np.testing.assert_allclose(cap.images, tiny_capture.images, atol=1 / 255)
+    np.testing.assert_allclose(cap.depths, tiny_capture.depths, atol=6e-4)  # 16-bit millimetres
+    assert list(cap.splits["test"]) == [0, 8, 16]  # every 8th frame held out
+
+
+def test_nerfstudio_per_frame_intrinsics_distortion_and_depth_scale(nerfstudio_dir):
+    meta_path = nerfstudio_dir / "transforms.json"
+    meta = json.loads(meta_path.read_text())
+    meta["k1"] = -0.05
+    meta["depth_unit_scale_factor"] = 2e-3
+    meta["frames"][1]["fl_x"] = 99.0
+    meta_path.write_text(json.dumps(meta))
+    cap = load_capture(nerfstudio_dir)
+    assert cap.intrinsics[1, 0] == 99.0 and cap.intrinsics[0, 0] == meta["fl_x"]
+    assert cap.distortion is not None and cap.distortion[0, 0] == -0.05
+    plain = load_capture(nerfstudio_dir)  # same file, same result
+    np.testing.assert_allclose(plain.depths, cap.depths)
+    assert cap.depths.max() > 2.0  # millimetre values read as 2 mm units
+
+
+def test_7scenes_fixture(tmp_path):
+    folder = write_7scenes(tmp_path / "rk", n=9)
+    cap = load_capture(folder)
+    assert detect_format(folder) == "7scenes"
+    assert cap.depths[0, 0, 0] == 0 and cap.depths[0, 0, 1] == 0  # 0 and 65535 are invalid
+    assert cap.depths[0, 1, 1] == pytest.approx(1.5)
+    assert list(cap.splits["test"]) == [0, 8]
+    np.testing.assert_allclose(cap.world_from_cam[2][0, 3], 0.2)
+
+
+@pytest.mark.parametrize(
+    "break_it, message",
+    [
+        (lambda d: (d / "images" / "frame_0003.png").unlink(), "frame_0003.png: file not found"),
+        (lambda d: (d / "images" / "frame_0002.png").write_bytes(b"not a png"), "frame_0002.png: cannot read image"),
+        (lambda d: _edit(d, lambda m: m.update(frames=[])), "no frames"),
+        (lambda d: _edit(d, lambda m: m["frames"][4].update(transform_matrix=[[float("nan")] * 4] * 4)), "NaN"),
+        (lambda d: _edit(d, lambda m: m["frames"][5].update(transform_matrix=np.diag([0, 0, 0, 1.0]).tolist())), "not invertible"),
+        (lambda d: Image.fromarray(np.zeros((5, 5), np.uint16)).save(d / "images" / "frame_0001.depth.png"), "frame_0001.depth.png: depth is 5x5"),
+    ],
+)
+def test_bad_input_names_the_file_and_problem(nerfstudio_dir, break_it, message):
+    break_it(nerfstudio_dir)
+    with pytest.raises(VoxfuseError, match=message.replace(".", r"\.").replace("(", r"\(")):
+        load_capture(nerfstudio_dir)
+
+
+def _edit(folder, change):
+    path = folder / "transforms.json"
+    meta = json.loads(path.read_text())
+    change(meta)
+    path.write_text(json.dumps(meta))
+
+
+def test_unknown_format_and_missing_folder(tmp_path):
+    (tmp_path / "junk").mkdir()
+    with pytest.raises(VoxfuseError, match="unknown capture format"):
+        load_capture(tmp_path / "junk")
+    with pytest.raises(VoxfuseError, match="no such file or folder"):
+        load_capture(tmp_path / "absent")
+
+
+@requires_shared("nerf_synthetic_lego_400")
+def test_real_blender_lego():
+    cap = load_capture(shared_data("nerf_synthetic_lego_400"), downscale=4)
+    assert {k: len(v) for k, v in cap.splits.items()} == {"train": 100, "val": 100, "test": 200}
+    assert cap.images.shape[1:] == (100, 100, 3)
+    assert cap.intrinsics[0, 0] == pytest.approx(555.555 / 4, rel=1e-4)
+    centres = cap.world_from_cam[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(centres, axis=1), 4.031, atol=0.01)
+    # OpenCV +z of every camera points at the origin (within a few degrees)
+    cosines = np.einsum("ij,ij->i", cap.world_from_cam[:, :3, 2], -centres / np.linalg.norm(centres, axis=1, keepdims=True))
+    assert cosines.min() > 0.99
+
+
+@requires_shared("rgbd_7scenes_redkitchen")
+def test_real_7scenes_redkitchen():
+    cap = load_capture(shared_data("rgbd_7scenes_redkitchen"), downscale=4)
+    assert cap.n_frames == 300 and cap.depths.shape == (300, 120, 160)
+    assert len(cap.splits["test"]) == 38
+    valid = cap.depths[cap.depths > 0]
+    assert 0.8 < np.percentile(valid, 5) and np.percentile(valid, 95) < 3.0  # README: 0.93-2.81 m

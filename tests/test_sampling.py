@@ -1,0 +1,44 @@
+import numpy as np
+import torch
+
+from voxfuse.rendering.sampling import march_rays, march_rays_reference
+from voxfuse.types import Rays
+
+LO, HI = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
+
+
+def random_rays(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    o = -2.5 * d + 0.5 * torch.randn(n, 3, generator=g)
+    return Rays(o, d, torch.ones(n))
+
+
+def test_fast_matches_reference():
+    rays = random_rays(64)
+    occ = np.random.default_rng(1).random((5, 6, 7)) > 0.5
+    offsets = np.random.default_rng(2).random(64)
+    fast = march_rays(rays, LO, HI, occ, 0.03, 0.1, 100.0, offsets)
+    ref = march_rays_reference(rays, LO, HI, occ, 0.03, 0.1, 100.0, offsets)
+    assert len(fast) == len(ref) > 0
+    assert torch.equal(fast.ray_ids, ref.ray_ids)
+    torch.testing.assert_close(fast.t, ref.t)
+
+
+def test_samples_lie_in_occupied_cells_inside_the_box():
+    rays = random_rays(200)
+    occ = np.zeros((4, 4, 4), bool)
+    occ[1:3, 1:3, 1:3] = True  # the central cube [-0.5, 0.5]^3
+    s = march_rays(rays, LO, HI, occ, 0.01)
+    assert len(s) > 0
+    assert torch.all(s.positions.abs() <= 0.5 + 1e-5)
+    assert torch.all(s.ray_ids[1:] >= s.ray_ids[:-1])  # packed, sorted by ray
+    same = s.ray_ids[1:] == s.ray_ids[:-1]
+    assert torch.all(s.t[1:][same] > s.t[:-1][same])  # sorted by t within a ray
+
+
+def test_empty_grid_and_missing_rays_give_no_samples():
+    rays = random_rays(10)
+    assert len(march_rays(rays, LO, HI, np.zeros((3, 3, 3), bool), 0.05)) == 0
+    away = Rays(torch.tensor([[5.0, 5.0, 5.0]]), torch.tensor([[1.0, 0.0, 0.0]]), torch.ones(1))
+    assert len(march_rays(away, LO, HI, np.ones((3, 3, 3), bool), 0.05)) == 0

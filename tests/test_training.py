@@ -1,0 +1,87 @@
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from voxfuse.evaluation.evaluate import evaluate_scene
+from voxfuse.rendering.interp import trilinear
+from voxfuse.training import trainer
+from voxfuse.training.checkpoint import load_checkpoint
+from voxfuse.training.config import RunConfig, preset
+from voxfuse.training.scene import load_run
+
+
+def tiny_config(iters=300):
+    cfg = preset("tiny")
+    cfg.train = dataclasses.replace(cfg.train, iters=iters, checkpoint_every_s=1e9)
+    return cfg
+
+
+def test_smoke_fit_beats_a_psnr_bar(tmp_path, tiny_capture):
+    summary = trainer.fit(tiny_capture, tiny_config(), tmp_path / "run", show_progress=False)
+    assert summary["iterations"] == 300
+    scene, _, _ = load_run(tmp_path / "run")
+    metrics, _ = evaluate_scene(scene, tiny_capture, "test")
+    # measured: 24.4 dB on the three held-out 32x32 views after 300 iterations (34 dB on train views)
+    assert metrics["psnr"] > 20.0
+    assert metrics["depth_mae_m"] < 0.1
+    for name in ("config.json", "history.json", "loss.png", "train_summary.json", "checkpoint.pt"):
+        assert (tmp_path / "run" / name).is_file()
+
+
+def _params(run_dir):
+    state = load_checkpoint(run_dir)
+    return state["field"]["density"], state["field"]["features"], state["field"]["mlp"]
+
+
+def test_same_seed_same_result(tmp_path, tiny_capture):
+    for name in ("a", "b"):
+        trainer.fit(tiny_capture, tiny_config(60), tmp_path / name, show_progress=False)
+    for x, y in zip(_params(tmp_path / "a")[:2], _params(tmp_path / "b")[:2]):
+        assert torch.equal(x, y)
+
+
+def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_capture, monkeypatch):
+    cfg = tiny_config(80)
+    trainer.fit(tiny_capture, cfg, tmp_path / "straight", show_progress=False)
+
+    real_step = trainer.train_step
+    calls = {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 45:
+            raise KeyboardInterrupt
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "train_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.fit(tiny_capture, cfg, tmp_path / "resumed", show_progress=False)
+    saved = load_checkpoint(tmp_path / "resumed")
+    assert saved["it"] == 44  # nothing after the last completed iteration is lost
+    monkeypatch.setattr(trainer, "train_step", real_step)
+    trainer.fit(tiny_capture, RunConfig.from_dict(saved["config"]), tmp_path / "resumed", resume_from=saved, show_progress=False)
+    for x, y in zip(_params(tmp_path / "straight")[:2], _params(tmp_path / "resumed")[:2]):
+        assert torch.equal(x, y)
+
+
+def test_growth_tightens_the_box_and_keeps_values(tiny_capture):
+    cfg = tiny_config(100)
+    state = trainer.initial_state(tiny_capture, cfg)
+    data = trainer.TrainRays.from_capture(tiny_capture, tiny_capture.splits["train"])
+    for _ in range(60):
+        trainer.train_step(state, data, cfg, 1.0)
+    old = state.scene.field
+    trainer.grow(state, cfg)
+    new = state.scene.field
+    assert np.all(new.lo >= old.lo - 1e-9) and np.all(new.hi <= old.hi + old.voxel_size)
+    assert new.voxel_size < old.voxel_size
+    # every new vertex holds the old field's (raw) value at its position
+    idx = np.random.default_rng(0).integers(0, new.shape, (200, 3))
+    pts = torch.from_numpy((new.lo + idx * new.voxel_size).astype(np.float32))
+    with torch.no_grad():
+        torch.testing.assert_close(new.sigma(pts), old.sigma(pts), rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(new.features[idx[:, 0], idx[:, 1], idx[:, 2]],
+                                   trilinear(old.features, (pts - torch.tensor(old.lo, dtype=torch.float32)) / old.voxel_size),
+                                   rtol=1e-4, atol=1e-4)
