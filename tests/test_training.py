@@ -85,3 +85,11 @@ def test_growth_tightens_the_box_and_keeps_values(tiny_capture):
         torch.testing.assert_close(new.features[idx[:, 0], idx[:, 1], idx[:, 2]],
                                    trilinear(old.features, (pts - torch.tensor(old.lo, dtype=torch.float32)) / old.voxel_size),
                                    rtol=1e-4, atol=1e-4)
+
+
+def test_background_checkpoints_during_training(tmp_path, tiny_capture):
+    cfg = tiny_config(40)
+    cfg.train = dataclasses.replace(cfg.train, checkpoint_every_s=0.0)  # save whenever the writer is free
+    trainer.fit(tiny_capture, cfg, tmp_path / "run", show_progress=False)
+    assert load_checkpoint(tmp_path / "run")["it"] == 40
+    assert not list((tmp_path / "run").glob(".checkpoint-*"))  # no temporary files left behind

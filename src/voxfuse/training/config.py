@@ -34,7 +34,7 @@ class TrainConfig:
     weight_threshold: float = 1e-4
     background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned
     seed: int = 0
-    checkpoint_every_s: float = 15.0
+    checkpoint_every_s: float = 10.0  # written on a background thread
 
 
 @dataclass

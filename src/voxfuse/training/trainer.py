@@ -22,7 +22,7 @@ from ..fields.voxel_field import VoxelField
 from ..rendering.rays import capture_rays
 from ..rendering.render import RenderSettings, render_rays
 from ..types import Capture, Rays
-from .checkpoint import save_checkpoint
+from .checkpoint import BackgroundCheckpointer, save_checkpoint
 from .config import RunConfig
 from .losses import depth_l1_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
@@ -209,6 +209,7 @@ def fit(
     t = cfg.train
     start = time.perf_counter() - state.seconds
     last_save = time.perf_counter()
+    writer = BackgroundCheckpointer(run_dir)
     bar = tqdm(total=1000, unit="‰", disable=show_progress is False or (show_progress is None and not sys.stderr.isatty()),
                bar_format="{l_bar}{bar}| {elapsed}<{remaining} {postfix}", desc="train")
     ema_mse, it_rate, rate_clock, rate_it = None, 0.0, time.perf_counter(), state.it
@@ -232,16 +233,17 @@ def fit(
                 state.history.append({"it": state.it, "seconds": round(state.seconds, 3), "loss": loss, "psnr": psnr_from_mse(ema_mse)})
                 bar.n = int(min(prog, 1.0) * 1000)
                 bar.set_postfix_str(f"it {state.it} loss {loss:.4f} psnr {psnr_from_mse(ema_mse):.2f} {it_rate:.1f} it/s")
-            if time.perf_counter() - last_save >= t.checkpoint_every_s:
-                save_checkpoint(run_dir, state_dict(state, cfg))
+            if time.perf_counter() - last_save >= t.checkpoint_every_s and writer.save(state_dict(state, cfg)):
                 last_save = time.perf_counter()
     except KeyboardInterrupt:
         state.seconds = time.perf_counter() - start
+        writer.close()
         save_checkpoint(run_dir, state_dict(state, cfg))
         bar.close()
         raise
     bar.n = 1000
     bar.close()
+    writer.close()
     save_checkpoint(run_dir, state_dict(state, cfg))
     summary = {
         "iterations": state.it,
