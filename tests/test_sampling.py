@@ -42,3 +42,31 @@ def test_empty_grid_and_missing_rays_give_no_samples():
     assert len(march_rays(rays, LO, HI, np.zeros((3, 3, 3), bool), 0.05)) == 0
     away = Rays(torch.tensor([[5.0, 5.0, 5.0]]), torch.tensor([[1.0, 0.0, 0.0]]), torch.ones(1))
     assert len(march_rays(away, LO, HI, np.ones((3, 3, 3), bool), 0.05)) == 0
+
+
+def test_visible_marching_matches_march_then_weight_mask():
+    from voxfuse.rendering.compositing import composite_weights
+    from voxfuse.rendering.interp import trilinear_reference
+    from voxfuse.rendering.sampling import DensityGrid, march_visible
+
+    rng = np.random.default_rng(3)
+    raw = rng.normal(0.0, 3.0, (9, 9, 9)).astype(np.float32)
+    vox = (HI - LO) / 8
+    density = DensityGrid(raw, LO, float(vox[0]), shift=-2.0, unit=0.1)
+    occ = rng.random((8, 8, 8)) > 0.2
+    rays = random_rays(300, seed=4)
+    offsets = rng.random(300)
+    threshold = 1e-3
+    fast = march_visible(rays, LO, HI, occ, 0.02, density, threshold, offsets=offsets)
+    every = march_rays_reference(rays, LO, HI, occ, 0.02, offsets=offsets)
+    coords = (every.positions.double() - torch.tensor(LO)) / density.voxel_size
+    sigma = torch.nn.functional.softplus(trilinear_reference(torch.from_numpy(raw).double()[..., None], coords)[:, 0] + density.shift) / density.unit
+    w = composite_weights(sigma * every.deltas.double(), every.ray_ids, len(rays))
+    ref = every.select(w >= threshold)
+    assert 0 < len(ref) < len(every)  # the threshold removes samples, some remain
+    near_threshold = (w - threshold).abs() < 1e-5
+    # Equal except, at most, samples within rounding of the threshold.
+    assert abs(len(fast) - len(ref)) <= int(near_threshold.sum())
+    if len(fast) == len(ref):
+        assert torch.equal(fast.ray_ids, ref.ray_ids)
+        torch.testing.assert_close(fast.t, ref.t)

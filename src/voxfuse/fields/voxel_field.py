@@ -25,6 +25,7 @@ from torch import nn
 from ..conventions import grid_vertex_coords
 from ..encoders.positional import encoded_size, positional_encoding
 from ..rendering.interp import GradSink, trilinear
+from ..rendering.sampling import DensityGrid
 
 
 @dataclass
@@ -116,14 +117,18 @@ class VoxelField:
         raw = trilinear(self.density, self._coords(positions), sink)[:, 0]
         return nn.functional.softplus(raw + self.shift) / self.density_unit
 
-    def rgb(self, positions: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-        """Colour in [0, 1] at ``[n, 3]`` points seen along unit directions ``[n, 3]`` -> ``[n, 3]``."""
+    def density_grid(self) -> DensityGrid:
+        """The density as :class:`DensityGrid` (a view, no copy) for the visibility-aware sampler."""
+        return DensityGrid(self.density.numpy()[..., 0], self.lo, self.voxel_size, self.shift, self.density_unit)
+
+    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
+        """Colour in [0, 1] at ``[n, 3]`` points; point ``i`` is seen along the unit direction
+        ``ray_dirs[ray_ids[i]]`` (directions are per ray, ``[n_rays, 3]``) -> ``[n, 3]``."""
         sink = self.feature_sink if torch.is_grad_enabled() else None
         if not self.use_decoder:
             return torch.sigmoid(trilinear(self.features, self._coords(positions), sink, channels=3))
         feat = trilinear(self.features, self._coords(positions), sink)
-        enc = positional_encoding(dirs, self.cfg.dir_freqs)
-        return torch.sigmoid(feat[:, :3] + self.mlp(torch.cat([feat, enc], -1)))
+        return torch.sigmoid(feat[:, :3] + self.mlp(feat, positional_encoding(ray_dirs, self.cfg.dir_freqs), ray_ids))
 
     def occupancy(self, alpha_threshold: float) -> np.ndarray:
         """Cells ``[X-1, Y-1, Z-1]`` where some vertex has step opacity above the threshold.
@@ -163,17 +168,37 @@ class VoxelField:
         return field
 
 
-def make_decoder(cfg: GridConfig, gen: torch.Generator) -> nn.Module:
-    """``[features, gamma(d)] -> hidden (ReLU) x mlp_layers -> 3``; last layer zero-initialised."""
-    width_in = cfg.n_features + encoded_size(3, cfg.dir_freqs)
-    layers: list[nn.Module] = []
-    for _ in range(cfg.mlp_layers):
-        lin = nn.Linear(width_in, cfg.mlp_width)
-        nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=gen)
-        nn.init.zeros_(lin.bias)
-        layers += [lin, nn.ReLU()]
-        width_in = cfg.mlp_width
-    out = nn.Linear(width_in, 3)
-    nn.init.zeros_(out.weight)
-    nn.init.zeros_(out.bias)
-    return nn.Sequential(*layers, out)
+class ColorDecoder(nn.Module):
+    """``MLP([f, gamma(d)])``: ReLU layers of ``width``, then 3 outputs (zero-initialised).
+
+    The first layer is split as ``W [f, gamma(d)] = W_f f + W_d gamma(d)``: the direction term is
+    computed once per ray and gathered per sample, the same result for much less work (a ray has
+    tens of samples).
+    """
+
+    def __init__(self, n_features: int, dir_size: int, width: int, layers: int, gen: torch.Generator):
+        super().__init__()
+        self.feature_in = nn.Linear(n_features, width)
+        self.dir_in = nn.Linear(dir_size, width, bias=False)
+        for lin in (self.feature_in, self.dir_in):
+            nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=gen)
+        nn.init.zeros_(self.feature_in.bias)
+        self.hidden = nn.ModuleList(nn.Linear(width, width) for _ in range(layers - 1))
+        for lin in self.hidden:
+            nn.init.kaiming_uniform_(lin.weight, a=math.sqrt(5), generator=gen)
+            nn.init.zeros_(lin.bias)
+        self.out = nn.Linear(width, 3)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, feat: torch.Tensor, ray_dir_enc: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
+        inplace = not torch.is_grad_enabled()
+        h = torch.relu_(self.feature_in(feat).add_(self.dir_in(ray_dir_enc).index_select(0, ray_ids))) if inplace else torch.relu(
+            self.feature_in(feat) + self.dir_in(ray_dir_enc).index_select(0, ray_ids))
+        for lin in self.hidden:
+            h = torch.relu_(lin(h)) if inplace else torch.relu(lin(h))
+        return self.out(h)
+
+
+def make_decoder(cfg: GridConfig, gen: torch.Generator) -> ColorDecoder:
+    return ColorDecoder(cfg.n_features, encoded_size(3, cfg.dir_freqs), cfg.mlp_width, cfg.mlp_layers, gen)

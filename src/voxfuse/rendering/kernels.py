@@ -98,6 +98,81 @@ def _ray_box(ox, oy, oz, dx, dy, dz, lo, hi):
     return t0, t1
 
 
+@nb.njit(inline="always")
+def _softplus(x):
+    return x if x > 20.0 else np.log1p(np.exp(x))
+
+
+@nb.njit(**_JIT)
+def _density_at(raw, x, y, z, glo, gvox, shift, unit):
+    """``softplus(trilinear(raw, (p - glo) / gvox) + shift) / unit`` for one point."""
+    nx, ny, nz = raw.shape
+    i, fx = _corner((x - glo[0]) / gvox, nx)
+    j, fy = _corner((y - glo[1]) / gvox, ny)
+    k, fz = _corner((z - glo[2]) / gvox, nz)
+    gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+    v = (
+        gx * (gy * (gz * raw[i, j, k] + fz * raw[i, j, k + 1]) + fy * (gz * raw[i, j + 1, k] + fz * raw[i, j + 1, k + 1]))
+        + fx * (gy * (gz * raw[i + 1, j, k] + fz * raw[i + 1, j, k + 1]) + fy * (gz * raw[i + 1, j + 1, k] + fz * raw[i + 1, j + 1, k + 1]))
+    )
+    return _softplus(v + shift) / unit
+
+
+@nb.njit(**_JIT)
+def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far,
+                       raw, glo, gvox, shift, unit, threshold, out_t, write, base):
+    """Like :func:`_march_one`, keeping only samples whose compositing weight
+    ``w = T (1 - exp(-sigma step))`` reaches ``threshold``, and stopping once ``T < threshold``
+    (after which no weight can reach it)."""
+    ox, oy, oz = origins[r, 0], origins[r, 1], origins[r, 2]
+    dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+    t0, t1 = _ray_box(ox, oy, oz, dx, dy, dz, lo, hi)
+    t0 = max(t0, near)
+    t1 = min(t1, far)
+    if t1 <= t0:
+        return 0
+    gx, gy, gz = occ.shape
+    count = 0
+    trans = 1.0
+    m = int(np.ceil((t0 - near) / step - offsets[r]))
+    while trans >= threshold:
+        t = near + (m + offsets[r]) * step
+        if t > t1:
+            break
+        if t >= t0:
+            px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+            ci = min(max(int((px - lo[0]) / cell[0]), 0), gx - 1)
+            cj = min(max(int((py - lo[1]) / cell[1]), 0), gy - 1)
+            ck = min(max(int((pz - lo[2]) / cell[2]), 0), gz - 1)
+            if occ[ci, cj, ck]:
+                keep_alpha = 1.0 - np.exp(-_density_at(raw, px, py, pz, glo, gvox, shift, unit) * step)
+                if trans * keep_alpha >= threshold:
+                    if write:
+                        out_t[base + count] = t
+                    count += 1
+                trans *= 1.0 - keep_alpha
+        m += 1
+    return count
+
+
+@nb.njit(parallel=True, **_JIT)
+def march_visible(origins, dirs, offsets, lo, hi, occ, cell, step, near, far,
+                  raw, glo, gvox, shift, unit, threshold, buffer, counts):
+    """One pass: ray ``r`` writes its kept sample distances to ``buffer[r, :counts[r]]``
+    (``buffer`` is ``[n_rays, max samples per ray]``); :func:`pack_rows` then packs them."""
+    for r in nb.prange(origins.shape[0]):
+        counts[r] = _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far,
+                                       raw, glo, gvox, shift, unit, threshold, buffer[r], True, 0)
+
+
+@nb.njit(parallel=True, **_JIT)
+def pack_rows(buffer, counts, starts, out):
+    """``out[starts[r] : starts[r] + counts[r]] = buffer[r, :counts[r]]``."""
+    for r in nb.prange(buffer.shape[0]):
+        for q in range(counts[r]):
+            out[starts[r] + q] = buffer[r, q]
+
+
 @nb.njit(**_JIT)
 def _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, out_t, write, base):
     """March ray ``r``; count samples (write=False) or store their t from index ``base``."""

@@ -1,10 +1,11 @@
-"""Render rays through any radiance field given as a value (it needs ``sigma(x)``, ``rgb(x, d)``,
+"""Render rays through any radiance field given as a value (it needs ``sigma(x)``, ``rgb(x, ray_dirs, ray_ids)``,
 ``lo``, ``hi`` and ``step``; see :class:`RadianceField`).
 
-Two passes, as DirectVoxGO does: (1) sample the occupied cells and compute the compositing weights
-from density alone, without gradients; (2) keep samples whose weight reaches ``weight_threshold``
-(this also ends rays early once transmittance is spent) and evaluate density and colour on those,
-with gradients, for the final composite.
+Two passes, as DirectVoxGO does: (1) march the occupied cells computing compositing weights from
+density alone, without gradients, keeping samples whose weight reaches ``weight_threshold`` and
+ending rays once transmittance is spent (one fused kernel, :func:`march_visible`); (2) evaluate
+density and colour on the kept samples, with gradients, for the final composite. With a threshold
+of 0 every sample in an occupied cell is kept.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ import numpy as np
 import torch
 
 from ..types import Rays, RenderOutput
-from .compositing import composite, composite_weights
-from .sampling import march_rays
+from .compositing import composite
+from .sampling import DensityGrid, march_rays, march_visible
 
 
 class RadianceField(Protocol):
@@ -29,7 +30,9 @@ class RadianceField(Protocol):
 
     def sigma(self, positions: torch.Tensor) -> torch.Tensor: ...
 
-    def rgb(self, positions: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor: ...
+    def density_grid(self) -> DensityGrid: ...
+
+    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor: ...
 
 
 @dataclass
@@ -48,13 +51,13 @@ def render_rays(
     offsets: np.ndarray | None = None,
 ) -> RenderOutput:
     """Volume-render ``rays`` (see module doc). ``offsets`` jitter the sample lattice per ray."""
-    samples = march_rays(rays, field.lo, field.hi, occupancy, field.step, settings.near, settings.far, offsets)
-    if settings.weight_threshold > 0 and len(samples):
-        with torch.no_grad():
-            w = composite_weights(field.sigma(samples.positions) * samples.deltas, samples.ray_ids, len(rays))
-        samples = samples.select(w >= settings.weight_threshold)
+    if settings.weight_threshold > 0:
+        samples = march_visible(rays, field.lo, field.hi, occupancy, field.step, field.density_grid(),
+                                settings.weight_threshold, settings.near, settings.far, offsets)
+    else:
+        samples = march_rays(rays, field.lo, field.hi, occupancy, field.step, settings.near, settings.far, offsets)
     sigma = field.sigma(samples.positions)
-    rgb = field.rgb(samples.positions, rays.dirs[samples.ray_ids])
+    rgb = field.rgb(samples.positions, rays.dirs, samples.ray_ids)
     return composite(samples, sigma, rgb, background)
 
 

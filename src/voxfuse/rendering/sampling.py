@@ -7,6 +7,8 @@ inside ``[near, far]`` and its cell is occupied. Each sample stands for an inter
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -16,6 +18,33 @@ from . import kernels
 
 def _f32(a) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(a, dtype=np.float32))
+
+
+@dataclass
+class DensityGrid:
+    """A density defined on a vertex grid: ``sigma(x) = softplus(trilinear(raw, (x - lo) / voxel_size)
+    + shift) / unit`` (per scene unit). Fields that have one let the sampler skip invisible samples."""
+
+    raw: np.ndarray  # float32 [X, Y, Z]
+    lo: np.ndarray
+    voxel_size: float
+    shift: float
+    unit: float
+
+
+def _march_args(rays, lo, hi, occupancy, step, near, far, offsets) -> tuple:
+    origins = _f32(rays.origins.numpy())
+    n = origins.shape[0]
+    offs = np.full(n, 0.5, np.float32) if offsets is None else _f32(offsets)
+    cell = _f32((np.asarray(hi) - np.asarray(lo)) / np.array(occupancy.shape))
+    occ = np.ascontiguousarray(occupancy, dtype=np.bool_)
+    return (origins, _f32(rays.dirs.numpy()), offs, _f32(lo), _f32(hi), occ, cell,
+            np.float32(step), np.float32(near), np.float32(far))
+
+
+def _packed(rays: Rays, t: np.ndarray, counts: np.ndarray, step: float) -> Samples:
+    ray_ids = torch.from_numpy(np.repeat(np.arange(len(counts)), counts))
+    return _make_samples(rays, torch.from_numpy(t), ray_ids, step)
 
 
 def march_rays(
@@ -29,21 +58,46 @@ def march_rays(
     offsets: np.ndarray | None = None,
 ) -> Samples:
     """Fast sampler (numba). ``occupancy`` is a bool ``[Gx, Gy, Gz]`` grid of cells over [lo, hi]."""
-    origins = _f32(rays.origins.numpy())
-    dirs = _f32(rays.dirs.numpy())
-    n = origins.shape[0]
-    offs = np.full(n, 0.5, np.float32) if offsets is None else _f32(offsets)
-    lo32, hi32 = _f32(lo), _f32(hi)
-    cell = _f32((np.asarray(hi) - np.asarray(lo)) / np.array(occupancy.shape))
-    occ = np.ascontiguousarray(occupancy, dtype=np.bool_)
-    counts = np.empty(n, np.int64)
-    args = (origins, dirs, offs, lo32, hi32, occ, cell, np.float32(step), np.float32(near), np.float32(far))
+    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets)
+    counts = np.empty(len(rays), np.int64)
     kernels.march_count(*args, counts)
-    starts = np.zeros(n, np.int64)
+    starts = np.zeros(len(rays), np.int64)
     np.cumsum(counts[:-1], out=starts[1:])
     t = np.empty(int(counts.sum()), np.float32)
     kernels.march_fill(*args, starts, t)
-    return _make_samples(rays, torch.from_numpy(t), torch.from_numpy(np.repeat(np.arange(n), counts)), step)
+    return _packed(rays, t, counts, step)
+
+
+def march_visible(
+    rays: Rays,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    occupancy: np.ndarray,
+    step: float,
+    density: DensityGrid,
+    weight_threshold: float,
+    near: float = 0.0,
+    far: float = 1e10,
+    offsets: np.ndarray | None = None,
+) -> Samples:
+    """:func:`march_rays`, keeping only samples whose compositing weight under ``density`` reaches
+    ``weight_threshold``, and ending each ray once its transmittance falls below it (one fused
+    kernel; equals :func:`march_rays` followed by :func:`~voxfuse.rendering.compositing.composite_weights`
+    and a weight mask, up to rounding at the threshold)."""
+    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets)
+    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    max_per_ray = int(np.ceil(np.linalg.norm(extent) / step)) + 2
+    buffer = np.empty((len(rays), max_per_ray), np.float32)
+    counts = np.empty(len(rays), np.int64)
+    kernels.march_visible(
+        *args, np.ascontiguousarray(density.raw, dtype=np.float32), np.asarray(density.lo, np.float64),
+        float(density.voxel_size), float(density.shift), float(density.unit), float(weight_threshold), buffer, counts,
+    )
+    starts = np.zeros(len(rays), np.int64)
+    np.cumsum(counts[:-1], out=starts[1:])
+    t = np.empty(int(counts.sum()), np.float32)
+    kernels.pack_rows(buffer, counts, starts, t)
+    return _packed(rays, t, counts, step)
 
 
 def march_rays_reference(rays, lo, hi, occupancy, step, near=0.0, far=1e10, offsets=None) -> Samples:
