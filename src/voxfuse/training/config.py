@@ -32,6 +32,9 @@ class TrainConfig:
     # whose compositing weight is below weight_threshold.
     occupancy_alpha: float = 1e-3
     weight_threshold: float = 1e-4
+    # Rendering after training (eval, render, viewer) skips samples below this weight: measured on
+    # lego, 1e-3 instead of 1e-4 changes test PSNR by -0.004 dB and renders 1.7x faster.
+    render_weight_threshold: float = 1e-3
     background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned
     seed: int = 0
     checkpoint_every_s: float = 10.0  # written on a background thread

@@ -73,5 +73,5 @@ def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
     cfg = RunConfig.from_dict(state["config"])
     field = VoxelField.from_state(cfg.grid, state["field"])
     bg = Background(state["background"]["logits"], state["background"]["learned"])
-    settings = RenderSettings(weight_threshold=cfg.train.weight_threshold)
+    settings = RenderSettings(weight_threshold=cfg.train.render_weight_threshold)
     return FittedScene(field, bg, state["occupancy"], settings), cfg, state
