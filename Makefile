@@ -9,7 +9,6 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (voxfuse needs Python 3.11)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)
 
@@ -19,12 +18,12 @@ demo: $(STAMP)
 	$(VENV)/bin/voxfuse demo --out demo_output
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -rs
 
 bench: $(STAMP)
 	$(PY) benchmarks/lego.py --out bench_output
-	$(PY) benchmarks/redkitchen.py --out bench_output
 	$(PY) benchmarks/render_speed.py --out bench_output
+	$(PY) benchmarks/redkitchen.py --out bench_output
 
 clean:
 	rm -rf $(VENV) demo_output bench_output

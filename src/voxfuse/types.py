@@ -14,6 +14,45 @@ from .errors import VoxfuseError
 
 
 @dataclass
+class ImuSamples:
+    """An IMU stream in the IMU frame: timestamps ``[n]`` (s, strictly increasing), gyroscope
+    ``[n, 3]`` (rad/s; None for accelerometer-only sensors such as the TUM RGB-D Kinect) and
+    accelerometer specific force ``[n, 3]`` (m/s^2)."""
+
+    timestamps: np.ndarray
+    accel: np.ndarray
+    gyro: np.ndarray | None = None
+    source: str = ""
+
+    def validate(self, line_offset: int = 1) -> "ImuSamples":
+        """Raise :class:`VoxfuseError` naming the first bad row (``line_offset`` = file line of row 0)."""
+        n = len(self.timestamps)
+        if n == 0:
+            raise VoxfuseError(f"{self.source}: the IMU stream is empty")
+        arrays = [self.accel] + ([self.gyro] if self.gyro is not None else [])
+        for arr in arrays:
+            if arr.shape != (n, 3):
+                raise VoxfuseError(f"{self.source}: IMU samples must be [n, 3], got {arr.shape}")
+        bad = ~np.isfinite(self.timestamps) | ~np.all(np.isfinite(np.concatenate(arrays, axis=1)), axis=1)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise VoxfuseError(f"{self.source} line {k + line_offset}: NaN or infinite IMU values")
+        step = np.diff(self.timestamps)
+        if np.any(step <= 0):
+            k = int(np.argmax(step <= 0)) + 1
+            what = "duplicate" if step[k - 1] == 0 else "non-monotonic"
+            raise VoxfuseError(f"{self.source} line {k + line_offset}: {what} timestamp {self.timestamps[k]!r}")
+        return self
+
+    def check_covers(self, t0: float, t1: float) -> None:
+        if self.timestamps[0] > t0 or self.timestamps[-1] < t1:
+            raise VoxfuseError(
+                f"{self.source}: IMU covers {self.timestamps[0]:.6f}..{self.timestamps[-1]:.6f} s but the "
+                f"camera frames span {t0:.6f}..{t1:.6f} s"
+            )
+
+
+@dataclass
 class Capture:
     """A set of posed frames: what every loader returns.
 
@@ -29,6 +68,7 @@ class Capture:
         bounds: optional ``[2, 3]`` axis-aligned box (lo, hi) that holds the scene.
         frame_names: one name (file stem) per frame, used in reports.
         source: a short description of where the capture came from (format and folder).
+        imu: optional IMU stream; imu_from_cam: 4x4 extrinsic; gravity_world: 3-vector (m/s^2).
     """
 
     images: np.ndarray
@@ -42,6 +82,9 @@ class Capture:
     bounds: np.ndarray | None = None
     frame_names: list[str] = field(default_factory=list)
     source: str = ""
+    imu: ImuSamples | None = None
+    imu_from_cam: np.ndarray | None = None
+    gravity_world: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -78,28 +121,12 @@ class Capture:
             raise VoxfuseError(
                 f"{self.source}: depth maps are {self.depths.shape[1:]} but images are {self.images.shape[1:3]}"
             )
+        if self.imu is not None and self.timestamps is not None:
+            self.imu.check_covers(float(self.timestamps.min()), float(self.timestamps.max()))
         for name, idx in self.splits.items():
             if len(idx) and (idx.min() < 0 or idx.max() >= n):
                 raise VoxfuseError(f"{self.source}: split '{name}' indexes frames outside 0..{n - 1}")
         return self
-
-    def subset(self, indices: np.ndarray) -> "Capture":
-        """The frames at ``indices`` as a new capture (splits dropped, one 'all' split)."""
-        idx = np.asarray(indices, dtype=np.int64)
-        pick = lambda a: None if a is None else a[idx]  # noqa: E731
-        return Capture(
-            images=self.images[idx],
-            intrinsics=self.intrinsics[idx],
-            world_from_cam=self.world_from_cam[idx],
-            depths=pick(self.depths),
-            distortion=pick(self.distortion),
-            timestamps=pick(self.timestamps),
-            splits={"all": np.arange(len(idx))},
-            background=self.background,
-            bounds=self.bounds,
-            frame_names=[self.frame_names[i] for i in idx] if self.frame_names else [],
-            source=self.source,
-        )
 
 
 @dataclass

@@ -27,6 +27,13 @@ def add_parser(sub, name: str) -> None:
     p.set_defaults(run=run)
 
 
+def _parse(command_module, argv: list[str]) -> argparse.Namespace:
+    """Arguments for another command, parsed by that command's own parser (so defaults agree)."""
+    parser = argparse.ArgumentParser(prog="voxfuse")
+    command_module.add_parser(parser.add_subparsers(), argv[0])
+    return parser.parse_args(argv)
+
+
 def run(args) -> int:
     out = args.out
     capture_dir = out / "capture"
@@ -35,13 +42,10 @@ def run(args) -> int:
         (run_dir / "checkpoint.pt").unlink()  # the demo always starts afresh
     write_nerfstudio(render_capture(args.views, args.size), capture_dir)
     print(f"generated {args.views} RGB-D views at {args.size}x{args.size} in {capture_dir}")
-    train_args = argparse.Namespace(
-        capture=capture_dir, out=run_dir, format=None, downscale=1, max_seconds=args.max_seconds, iters=None,
-        seed=0, resume=False, preset="default", bbox=None, depth_weight=None, batch_rays=4096, quiet=False,
-    )
+    train_args = _parse(train_cmd, ["train", str(capture_dir), "--out", str(run_dir), "--max-seconds", str(args.max_seconds)])
     train_cmd.run(train_args)
     m = evaluate_run(run_dir)
-    render_cmd.run(argparse.Namespace(run_dir=run_dir, out=out / "orbit", orbit=24))
+    render_cmd.run(_parse(render_cmd, ["render", str(run_dir), "--out", str(out / "orbit"), "--orbit", "24"]))
     summary = {k: m[k] for k in ("psnr", "ssim", "mae", "depth_mae_m", "n_images", "train_seconds") if k in m}
     print("demo summary:", json.dumps(summary))
     print(f"look at {run_dir / 'contact_sheet.png'} (render | truth | error), {run_dir / 'loss.png'} and {out / 'orbit'}")

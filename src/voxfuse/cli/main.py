@@ -6,9 +6,11 @@ import argparse
 import sys
 
 from ..errors import VoxfuseError
-from . import demo, evaluate, render, train
+from . import dataset, demo, evaluate, render, simulate, train
 
-COMMANDS = {"train": train, "eval": evaluate, "render": render, "demo": demo}
+COMMANDS = {
+    "train": train, "eval": evaluate, "render": render, "demo": demo, "simulate": simulate, "dataset": dataset,
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.run(args) or 0)
     except VoxfuseError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. an output folder that cannot be written
+        print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

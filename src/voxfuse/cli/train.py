@@ -34,6 +34,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="named configuration")
     p.add_argument("--bbox", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="scene box in world units (default: from depth or cameras)")
+    p.add_argument("--background", choices=["auto", "white", "black", "learned"],
+                   help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned)")
     p.add_argument("--depth-weight", type=float, help="weight of the L1 depth loss (metres)")
     p.add_argument("--batch-rays", type=int, help="rays per iteration")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -53,6 +55,8 @@ def resolve_config(args) -> RunConfig:
         train["depth_weight"] = args.depth_weight
     if args.batch_rays is not None:
         train["batch_rays"] = args.batch_rays
+    if args.background is not None:
+        train["background"] = args.background
     cfg.train = dataclasses.replace(cfg.train, **train)
     cfg.capture = str(args.capture.resolve())
     cfg.format = args.format

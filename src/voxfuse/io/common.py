@@ -23,12 +23,13 @@ def read_json(path: Path) -> dict:
 
 
 def holdout_splits(n: int) -> dict[str, np.ndarray]:
-    """Deterministic split: frames 0, 8, 16, ... are test frames, the rest train."""
+    """Deterministic split: frames 0, 8, 16, ... are test frames, the rest train (a single frame is
+    both, so a one-frame capture can still be fitted and scored)."""
     idx = np.arange(n)
-    test = idx % HOLDOUT_EVERY == 0
     if n < 2:
-        test[:] = False
-    return {"train": idx[~test], "test": idx[test] if test.any() else idx[:1]}
+        return {"train": idx, "test": idx}
+    test = idx % HOLDOUT_EVERY == 0
+    return {"train": idx[~test], "test": idx[test]}
 
 
 def scale_intrinsics(intrinsics: np.ndarray, factor: int) -> np.ndarray:

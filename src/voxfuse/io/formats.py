@@ -10,11 +10,13 @@ from ..types import Capture
 from .blender import is_blender, load_blender
 from .nerfstudio import is_nerfstudio, load_nerfstudio
 from .sevenscenes import is_7scenes, load_7scenes
+from .tum import is_tum, load_tum_rgbd
 
 FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[..., Capture]]] = {
     "blender": (is_blender, load_blender),
     "nerfstudio": (is_nerfstudio, load_nerfstudio),
     "7scenes": (is_7scenes, load_7scenes),
+    "tum": (is_tum, load_tum_rgbd),
 }
 
 
@@ -34,7 +36,7 @@ def detect_format(path: Path) -> str:
             return name
     raise VoxfuseError(
         f"{path}: unknown capture format (looked for transforms_train.json, transforms.json, "
-        f"frame-*.pose.txt); use --format {{{','.join(FORMATS)}}}"
+        f"frame-*.pose.txt, rgb.txt + depth.txt); use --format {{{','.join(FORMATS)}}}"
     )
 
 

@@ -6,6 +6,10 @@ optionally ``camera_angle_y``), at the top level or per frame; OPENCV distortion
 Optional per-frame ``depth_file_path`` (16-bit PNG) scaled by ``depth_unit_scale_factor``
 (metres per unit, default 1e-3 = millimetres) and ``timestamp`` (seconds). Splits come from
 ``train_filenames``/``test_filenames`` if present, else every 8th frame is held out.
+
+voxfuse's IMU extension (written by ``voxfuse simulate``): top-level ``imu_path`` (an EuRoC-style
+CSV), ``imu_from_cam`` (4x4) and ``gravity_world`` (3-vector, m/s^2); frame ``timestamp`` values
+are then required and the IMU must cover them.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from ..conventions import opencv_from_opengl_pose
 from ..errors import VoxfuseError
 from ..types import Capture
 from .common import holdout_splits, matrix4, read_json, scale_intrinsics
+from .euroc import read_euroc_imu
 from .images import downscale_depth, downscale_image, read_depth, read_rgb
 
 DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
@@ -96,6 +101,15 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
                 raise VoxfuseError(f"{meta_path}: {split}_filenames lists unknown files, e.g. {missing[0]}")
             splits[split] = np.array([by_name[str(Path(f))] for f in meta[f"{split}_filenames"]], np.int64)
     distortion = np.array(dist, np.float64)
+    imu = imu_from_cam = gravity = None
+    if "imu_path" in meta:
+        imu = read_euroc_imu(folder / meta["imu_path"])
+        if not stamps:
+            raise VoxfuseError(f"{meta_path}: has 'imu_path' but the frames have no 'timestamp'")
+        imu_from_cam = matrix4(meta.get("imu_from_cam", np.eye(4).tolist()), f"{meta_path} imu_from_cam")
+        gravity = np.asarray(meta.get("gravity_world", [0.0, 0.0, -9.81]), np.float64)
+        if gravity.shape != (3,):
+            raise VoxfuseError(f"{meta_path}: gravity_world must be a 3-vector")
     return Capture(
         images=np.stack(images),
         intrinsics=np.stack(intr),
@@ -106,4 +120,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
         splits=splits,
         frame_names=names,
         source=f"nerfstudio:{meta_path}",
+        imu=imu,
+        imu_from_cam=imu_from_cam,
+        gravity_world=gravity,
     ).validate()

@@ -29,6 +29,7 @@ from .optim import SparseGridAdam
 from .scene import Background, FittedScene
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
+LOG_EVERY_S = 10.0
 
 
 @dataclass
@@ -210,8 +211,11 @@ def fit(
     start = time.perf_counter() - state.seconds
     last_save = time.perf_counter()
     writer = BackgroundCheckpointer(run_dir)
-    bar = tqdm(total=1000, unit="‰", disable=show_progress is False or (show_progress is None and not sys.stderr.isatty()),
-               bar_format="{l_bar}{bar}| {elapsed}<{remaining} {postfix}", desc="train")
+    # A progress bar on a terminal; elsewhere (logs, CI) one status line every LOG_EVERY_S seconds.
+    use_bar = show_progress is True or (show_progress is None and sys.stderr.isatty())
+    log_lines = show_progress is None and not use_bar
+    last_log = time.perf_counter()
+    bar = tqdm(total=1000, unit="‰", disable=not use_bar, bar_format="{l_bar}{bar}| {elapsed}<{remaining} {postfix}", desc="train")
     ema_mse, it_rate, rate_clock, rate_it = None, 0.0, time.perf_counter(), state.it
     try:
         while True:
@@ -232,7 +236,11 @@ def fit(
                 rate_clock, rate_it = now, state.it
                 state.history.append({"it": state.it, "seconds": round(state.seconds, 3), "loss": loss, "psnr": psnr_from_mse(ema_mse)})
                 bar.n = int(min(prog, 1.0) * 1000)
-                bar.set_postfix_str(f"it {state.it} loss {loss:.4f} psnr {psnr_from_mse(ema_mse):.2f} {it_rate:.1f} it/s")
+                status = f"it {state.it} loss {loss:.4f} psnr {psnr_from_mse(ema_mse):.2f} {it_rate:.1f} it/s"
+                bar.set_postfix_str(status)
+                if log_lines and now - last_log >= LOG_EVERY_S:
+                    print(f"train {100 * min(prog, 1.0):5.1f}% {state.seconds:7.1f} s  {status}", file=sys.stderr, flush=True)
+                    last_log = now
             if time.perf_counter() - last_save >= t.checkpoint_every_s and writer.save(state_dict(state, cfg)):
                 last_save = time.perf_counter()
     except KeyboardInterrupt:

@@ -1,0 +1,64 @@
+"""``voxfuse simulate MESH --out CAPTURE``: a multi-modal capture (RGB, depth, IMU) from a mesh."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from ..sim.meshes import load_mesh
+from ..sim.simulate import SimConfig, simulate
+from ..sim.writer import write_capture
+
+
+def add_sim_options(p) -> None:
+    d = SimConfig()
+    p.add_argument("--views", type=int, default=d.views, help="number of camera frames")
+    p.add_argument("--size", type=int, default=d.width, help="image width and height (pixels)")
+    p.add_argument("--fov", type=float, default=d.fov_deg, help="horizontal field of view (degrees)")
+    p.add_argument("--trajectory", choices=["orbit", "handheld", "sphere"], default=d.trajectory,
+                   help="orbit: level circle; handheld: smooth random walk around the object; "
+                   "sphere: random views on a sphere (no IMU: the views are not a continuous path)")
+    p.add_argument("--distance", type=float, default=d.distance, help="camera distance in bounding-box diagonals")
+    p.add_argument("--fps", type=float, default=d.fps, help="camera frame rate (Hz)")
+    p.add_argument("--imu-rate", type=float, default=d.imu_rate, help="IMU rate (Hz)")
+    p.add_argument("--depth-noise", choices=["none", "kinect"], default=d.depth_noise)
+    p.add_argument("--imu-noise", choices=["none", "euroc"], default=d.imu_noise, help="euroc: ADIS16448 densities")
+    p.add_argument("--lighting", choices=["fixed", "varying"], default=d.lighting)
+    p.add_argument("--occluders", type=int, default=d.occluders, metavar="K", help="random boxes between camera and object")
+    p.add_argument("--distractor", action="store_true", help="add a sphere moving around the object")
+    p.add_argument("--background", type=float, nargs=3, default=d.background, metavar=("R", "G", "B"))
+    p.add_argument("--up", choices=["y", "z"], default="y", help="the mesh's up axis (ModelNet: z)")
+    p.add_argument("--seed", type=int, default=d.seed)
+
+
+def sim_config(args) -> SimConfig:
+    return dataclasses.replace(
+        SimConfig(), views=args.views, width=args.size, height=args.size, fov_deg=args.fov, trajectory=args.trajectory,
+        distance=args.distance, fps=args.fps, imu_rate=args.imu_rate, depth_noise=args.depth_noise,
+        imu_noise=args.imu_noise, lighting=args.lighting, occluders=args.occluders, distractor=args.distractor,
+        background=tuple(args.background), seed=args.seed,
+    )
+
+
+def add_parser(sub, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="simulate an RGB-D + IMU capture from a mesh",
+        description="Normalise MESH (bounding-box diagonal 1, +y up; 1 unit = 1 m), ray-cast RGB, depth, "
+        "normals and masks along a smooth trajectory, synthesise the IMU of a rig-mounted sensor, and write "
+        "a nerfstudio capture with imu.csv (EuRoC columns), groundtruth.txt (TUM), gt_mesh.ply and "
+        "occupancy_32/128.npz.",
+    )
+    p.add_argument("mesh", type=Path, help="OBJ (with MTL), OFF, PLY or GLB file")
+    p.add_argument("--out", type=Path, required=True, metavar="CAPTURE")
+    add_sim_options(p)
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    mesh = load_mesh(args.mesh, up=args.up)
+    cfg = sim_config(args)
+    path = write_capture(args.out, simulate(mesh, cfg), mesh)
+    print(f"wrote {cfg.views} frames {cfg.width}x{cfg.height} of {args.mesh.name} ({len(mesh.faces)} faces, "
+          f"{cfg.trajectory}, depth noise {cfg.depth_noise}, IMU {'none' if cfg.trajectory == 'sphere' else cfg.imu_noise}) -> {path}")
+    return 0

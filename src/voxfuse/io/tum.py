@@ -1,0 +1,157 @@
+"""TUM formats: trajectories (``t tx ty tz qx qy qz qw``) and TUM RGB-D sequence folders
+(``rgb.txt``, ``depth.txt``, ``groundtruth.txt``, optional ``accelerometer.txt``; depth PNGs in
+units of 1/5000 m). Each colour frame is associated with the nearest depth frame and the nearest
+ground-truth pose within ``ASSOCIATION_TOLERANCE_S``; frames without both are skipped and counted
+in the capture's source note. Intrinsics: the published values of freiburg1/2/3 when the folder
+name says which, else the ROS defaults (525, 525, 319.5, 239.5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..errors import VoxfuseError
+from ..types import Capture, ImuSamples
+from .common import holdout_splits, scale_intrinsics
+from .images import downscale_depth, downscale_image, read_depth, read_rgb
+
+ASSOCIATION_TOLERANCE_S = 0.02
+TUM_DEPTH_METRES_PER_UNIT = 1.0 / 5000.0
+INTRINSICS = {
+    "freiburg1": (517.3, 516.5, 318.6, 255.3),
+    "freiburg2": (520.9, 521.0, 325.1, 249.7),
+    "freiburg3": (535.4, 539.2, 320.1, 247.6),
+}
+DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)
+
+
+def _lines(path: Path):
+    if not path.is_file():
+        raise VoxfuseError(f"{path}: file not found")
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if line and not line.startswith("#"):
+            yield lineno, line.split()
+
+
+def _increasing(path: Path, linenos: list[int], times: np.ndarray) -> None:
+    step = np.diff(times)
+    if np.any(step <= 0):
+        k = int(np.argmax(step <= 0)) + 1
+        what = "duplicate" if step[k - 1] == 0 else "non-monotonic"
+        raise VoxfuseError(f"{path} line {linenos[k]}: {what} timestamp {times[k]!r}")
+
+
+def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps ``[n]`` (s) and poses ``[n, 4, 4]`` from a TUM trajectory file."""
+    path = Path(path)
+    linenos, rows = [], []
+    for lineno, parts in _lines(path):
+        if len(parts) != 8:
+            raise VoxfuseError(f"{path} line {lineno}: expected 't tx ty tz qx qy qz qw', got {len(parts)} values")
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError:
+            raise VoxfuseError(f"{path} line {lineno}: not a number") from None
+        linenos.append(lineno)
+    if not rows:
+        raise VoxfuseError(f"{path}: no poses")
+    rows = np.array(rows)
+    bad = ~np.all(np.isfinite(rows), axis=1)
+    if bad.any():
+        raise VoxfuseError(f"{path} line {linenos[int(np.argmax(bad))]}: NaN or infinite values")
+    _increasing(path, linenos, rows[:, 0])
+    pose = np.tile(np.eye(4), (len(rows), 1, 1))
+    pose[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    pose[:, :3, 3] = rows[:, 1:4]
+    return rows[:, 0], pose
+
+
+def write_tum_trajectory(path: Path, times, poses) -> None:
+    quats = Rotation.from_matrix(np.asarray(poses)[:, :3, :3]).as_quat()  # x, y, z, w
+    with open(path, "w") as f:
+        f.write("# timestamp tx ty tz qx qy qz qw\n")
+        for t, pose, q in zip(times, poses, quats):
+            x, y, z = pose[:3, 3]
+            f.write(f"{t:.9f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+
+
+def _file_list(folder: Path, name: str) -> tuple[np.ndarray, list[Path]]:
+    path = folder / name
+    times, files, linenos = [], [], []
+    for lineno, parts in _lines(path):
+        if len(parts) != 2:
+            raise VoxfuseError(f"{path} line {lineno}: expected 'timestamp filename'")
+        f = folder / parts[1]
+        if not f.is_file():
+            raise VoxfuseError(f"{path} line {lineno}: listed file {parts[1]} does not exist")
+        times.append(float(parts[0]))
+        files.append(f)
+        linenos.append(lineno)
+    if not files:
+        raise VoxfuseError(f"{path}: lists no files")
+    times = np.array(times)
+    _increasing(path, linenos, times)
+    return times, files
+
+
+def _nearest(query: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    idx = np.clip(np.searchsorted(times, query), 1, len(times) - 1)
+    left_closer = np.abs(query - times[idx - 1]) <= np.abs(times[idx] - query)
+    idx = np.where(left_closer, idx - 1, idx)
+    return idx, np.abs(times[idx] - query)
+
+
+def is_tum(folder: Path) -> bool:
+    return (folder / "rgb.txt").is_file() and (folder / "depth.txt").is_file()
+
+
+def read_tum_accelerometer(path: Path) -> ImuSamples:
+    linenos, rows = [], []
+    for lineno, parts in _lines(path):
+        if len(parts) != 4:
+            raise VoxfuseError(f"{path} line {lineno}: expected 'timestamp ax ay az'")
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError:
+            raise VoxfuseError(f"{path} line {lineno}: not a number") from None
+        linenos.append(lineno)
+    rows = np.array(rows).reshape(-1, 4)
+    imu = ImuSamples(rows[:, 0], rows[:, 1:4], None, source=str(path))
+    return imu.validate(linenos[0] if linenos else 1)
+
+
+def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
+    folder = Path(folder)
+    rgb_t, rgb_files = _file_list(folder, "rgb.txt")
+    depth_t, depth_files = _file_list(folder, "depth.txt")
+    gt_t, gt_pose = read_tum_trajectory(folder / "groundtruth.txt")
+    d_idx, d_gap = _nearest(rgb_t, depth_t)
+    p_idx, p_gap = _nearest(rgb_t, gt_t)
+    keep = np.flatnonzero((d_gap <= ASSOCIATION_TOLERANCE_S) & (p_gap <= ASSOCIATION_TOLERANCE_S))
+    if len(keep) == 0:
+        raise VoxfuseError(f"{folder}: no colour frame has depth and a pose within {ASSOCIATION_TOLERANCE_S} s")
+    base = next((v for k, v in INTRINSICS.items() if k in folder.name), DEFAULT_INTRINSICS)
+    images, depths = [], []
+    for i in keep:
+        img = read_rgb(rgb_files[i])
+        depth = read_depth(depth_files[d_idx[i]], TUM_DEPTH_METRES_PER_UNIT)
+        if depth.shape != img.shape[:2]:
+            raise VoxfuseError(f"{depth_files[d_idx[i]]}: depth is {depth.shape[::-1]} but {rgb_files[i].name} is {img.shape[1::-1]}")
+        images.append(downscale_image(img, downscale))
+        depths.append(downscale_depth(depth, downscale))
+    imu = read_tum_accelerometer(folder / "accelerometer.txt") if (folder / "accelerometer.txt").is_file() else None
+    n = len(keep)
+    return Capture(
+        images=np.stack(images),
+        intrinsics=np.tile(scale_intrinsics(base, downscale), (n, 1)),
+        world_from_cam=gt_pose[p_idx[keep]],
+        depths=np.stack(depths),
+        timestamps=rgb_t[keep],
+        splits=holdout_splits(n),
+        frame_names=[rgb_files[i].stem for i in keep],
+        source=f"tum:{folder} ({len(rgb_t) - n} of {len(rgb_t)} colour frames without depth or pose skipped)",
+        imu=imu,
+    ).validate()

@@ -1,0 +1,1 @@
+"""Sensor models: depth noise, IMU noise, IMU integration."""

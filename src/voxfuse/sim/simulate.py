@@ -1,0 +1,169 @@
+"""Multi-modal captures from a mesh: RGB, z-depth, normals and object masks by Embree ray casting,
+along a smooth camera trajectory, with an IMU rigidly attached to the camera.
+
+World frame: the normalised mesh frame, +y up, gravity ``(0, -9.81, 0)`` m/s^2, units treated as
+metres (a normalised object has a 1 m bounding-box diagonal). Cameras use OpenCV axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from ..io.common import holdout_splits
+from ..rendering.rays import camera_dirs
+from ..sensors.depth_noise import kinect_depth
+from ..sensors.imu_noise import IMU_PRESETS, add_imu_noise
+from ..types import Capture, ImuSamples
+from .meshes import ColoredMesh
+from .raycast import MeshScene, shade_lambertian
+from .trajectory import Attached, Trajectory, imu_readings, look_at
+
+GRAVITY_WORLD = np.array([0.0, -9.81, 0.0])
+UP = np.array([0.0, 1.0, 0.0])
+AMBIENT = 0.3
+FIXED_LIGHT = np.array([0.3, 1.0, 0.5])
+
+
+def default_imu_from_cam() -> np.ndarray:
+    """The rig's fixed extrinsic: IMU axes = camera axes turned 90 deg about the optical axis, the IMU
+    3 cm right of and 2 cm below the lens (like a phone's IMU beside its camera)."""
+    cam_from_imu = np.eye(4)
+    cam_from_imu[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    cam_from_imu[:3, 3] = [0.03, 0.02, 0.0]
+    return np.linalg.inv(cam_from_imu)
+
+
+@dataclass
+class SimConfig:
+    """Simulator settings (saved beside every capture as ``sim_settings.json``)."""
+
+    views: int = 100
+    width: int = 128
+    height: int = 128
+    fov_deg: float = 50.0
+    trajectory: str = "orbit"  # orbit | handheld | sphere
+    distance: float = 1.6  # camera distance from the object centre, in bounding-box diagonals
+    fps: float = 10.0
+    imu_rate: float = 200.0
+    depth_noise: str = "none"  # none | kinect
+    imu_noise: str = "none"  # none | euroc
+    lighting: str = "fixed"  # fixed | varying (a random light per frame)
+    occluders: int = 0  # random boxes between the cameras and the object
+    distractor: bool = False  # a sphere moving around the object
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    seed: int = 0
+
+
+@dataclass
+class SimOutput:
+    capture: Capture
+    masks: np.ndarray  # [N, H, W] bool, the object only
+    normals: np.ndarray  # [N, H, W, 3] world normals (0 where nothing was hit)
+    imu_world_from_body: np.ndarray | None  # [n_imu, 4, 4] ground-truth world_from_imu
+    imu_truth: tuple[np.ndarray, np.ndarray] | None  # noise-free (gyro, accel)
+    config: SimConfig
+
+    def settings(self) -> dict:
+        return asdict(self.config)
+
+
+def _sphere_poses(n: int, radius: float, rng: np.random.Generator) -> np.ndarray:
+    """Random views on a sphere (elevation -10..70 deg) looking at the origin."""
+    az = rng.uniform(0, 2 * np.pi, n)
+    el = np.radians(rng.uniform(-10, 70, n))
+    pos = radius * np.stack([np.cos(el) * np.cos(az), np.sin(el), np.cos(el) * np.sin(az)], -1)
+    pose = np.tile(np.eye(4), (n, 1, 1))
+    pose[:, :3, :3] = look_at(pos, np.zeros((1, 3)), UP[None])
+    pose[:, :3, 3] = pos
+    return pose
+
+
+def _occluders(k: int, radius: float, rng: np.random.Generator) -> list[ColoredMesh]:
+    out = []
+    for _ in range(k):
+        size = rng.uniform(0.05, 0.15, 3)
+        box = trimesh.creation.box(extents=size)
+        a, r = rng.uniform(0, 2 * np.pi), rng.uniform(0.45, 0.7) * radius
+        box.apply_translation([r * np.cos(a), rng.uniform(-0.2, 0.4), r * np.sin(a)])
+        out.append(ColoredMesh(box.vertices, box.faces, np.tile(rng.uniform(0.1, 0.9, 3), (len(box.vertices), 1))))
+    return out
+
+
+def _distractor(t: float, duration: float) -> ColoredMesh:
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.07)
+    a = 2 * np.pi * 1.5 * t / max(duration, 1e-9)
+    sphere.apply_translation([0.55 * np.cos(a), 0.1 + 0.15 * np.sin(2 * a), 0.55 * np.sin(a)])
+    return ColoredMesh(sphere.vertices, sphere.faces, np.tile([0.9, 0.6, 0.1], (len(sphere.vertices), 1)))
+
+
+def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
+    """Render a capture of ``mesh`` (already normalised) as described by ``cfg``."""
+    rng = np.random.default_rng(cfg.seed)
+    radius = cfg.distance * float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
+    duration = cfg.views / cfg.fps
+    times = np.arange(cfg.views) / cfg.fps
+    traj = None
+    if cfg.trajectory == "sphere":
+        world_from_cam = _sphere_poses(cfg.views, radius, rng)
+    else:
+        traj = Trajectory(cfg.trajectory, duration, np.zeros(3), radius * 0.94, radius * 0.34, UP, cfg.seed)
+        world_from_cam = traj.world_from_body(times)
+    f = 0.5 * cfg.width / np.tan(np.radians(cfg.fov_deg) / 2)
+    intr = np.array([f, f, cfg.width / 2, cfg.height / 2])
+    d_cam = camera_dirs(intr, cfg.height, cfg.width).reshape(-1, 3)
+    static = MeshScene([mesh] + _occluders(cfg.occluders, radius, rng))
+    background = np.asarray(cfg.background, np.float64)
+    images, depths, masks, normals = [], [], [], []
+    for k, pose in enumerate(world_from_cam):
+        dirs = d_cam @ pose[:3, :3].T
+        origins = np.broadcast_to(pose[:3, 3], dirs.shape).copy()
+        hits = static.cast(origins, dirs)
+        if cfg.distractor:
+            moving = MeshScene([_distractor(times[k], duration)]).cast(origins, dirs)
+            closer = moving.t < hits.t
+            for name in ("t", "normal", "albedo"):
+                getattr(hits, name)[closer] = getattr(moving, name)[closer]
+            hits.mesh_id[closer] = 1000
+        light, gain = FIXED_LIGHT, 1.0
+        if cfg.lighting == "varying":
+            light = np.array([rng.normal(), abs(rng.normal()) + 0.3, rng.normal()])
+            gain = rng.uniform(0.7, 1.2)
+        rgb = np.clip(shade_lambertian(hits, light, AMBIENT, background / gain) * gain, 0, 1)
+        z = np.where(np.isfinite(hits.t), hits.t * d_cam[:, 2], 0.0).reshape(cfg.height, cfg.width)
+        if cfg.depth_noise == "kinect":
+            cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)).reshape(z.shape)
+            z = kinect_depth(z, cos_inc, f, rng)
+        images.append(rgb.reshape(cfg.height, cfg.width, 3))
+        depths.append(z)
+        masks.append((hits.mesh_id == 0).reshape(z.shape))
+        normals.append(hits.normal.reshape(cfg.height, cfg.width, 3))
+    imu = imu_pose = truth = None
+    imu_from_cam = default_imu_from_cam()
+    if traj is not None:
+        body = Attached(traj, np.linalg.inv(imu_from_cam))  # world_from_imu = world_from_cam @ cam_from_imu
+        imu_t = np.arange(0.0, times[-1] + 0.5 / cfg.imu_rate + 1.0 / cfg.imu_rate, 1.0 / cfg.imu_rate)
+        gyro, accel = imu_readings(body, imu_t, GRAVITY_WORLD)
+        truth = (gyro, accel)
+        gyro_n, accel_n, _, _ = add_imu_noise(gyro, accel, 1.0 / cfg.imu_rate, IMU_PRESETS[cfg.imu_noise], rng)
+        imu = ImuSamples(imu_t, accel_n, gyro_n, source="simulator")
+        imu_pose = body.world_from_body(imu_t)
+    capture = Capture(
+        images=np.stack(images).astype(np.float32),
+        intrinsics=np.tile(intr, (cfg.views, 1)),
+        world_from_cam=world_from_cam,
+        depths=np.stack(depths).astype(np.float32),
+        distortion=None,
+        timestamps=times,
+        splits=holdout_splits(cfg.views),
+        background=background.astype(np.float32),
+        frame_names=[f"frame_{k:04d}" for k in range(cfg.views)],
+        source="simulator",
+        imu=imu,
+        imu_from_cam=imu_from_cam if imu is not None else None,
+        gravity_world=GRAVITY_WORLD if imu is not None else None,
+    )
+    return SimOutput(capture.validate(), np.stack(masks), np.stack(normals).astype(np.float32), imu_pose, truth, cfg)

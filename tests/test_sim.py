@@ -1,0 +1,196 @@
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from conftest import requires_shared, shared_data
+from voxfuse.cli.main import main
+from voxfuse.errors import VoxfuseError
+from voxfuse.io import load_capture
+from voxfuse.io.euroc import read_euroc_imu
+from voxfuse.io.tum import read_tum_trajectory
+from voxfuse.sensors.depth_noise import axial_sigma, kinect_depth
+from voxfuse.sensors.imu import integrate_gyro, integrate_imu
+from voxfuse.sim.meshes import load_mesh
+from voxfuse.sim.simulate import GRAVITY_WORLD, SimConfig, default_imu_from_cam, simulate
+from voxfuse.sim.trajectory import Attached, Trajectory, imu_readings, velocity
+from voxfuse.sim.writer import write_capture
+
+
+@pytest.fixture(scope="module")
+def toy_mesh_path(tmp_path_factory):
+    """A box on a sphere, written as OBJ with per-vertex colours."""
+    box = trimesh.creation.box(extents=(0.6, 0.3, 0.4))
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
+    ball.apply_translation([0, 0.3, 0])
+    mesh = trimesh.util.concatenate([box, ball])
+    mesh.visual.vertex_colors = np.tile([200, 80, 40, 255], (len(mesh.vertices), 1))
+    path = tmp_path_factory.mktemp("mesh") / "toy.obj"
+    mesh.export(path)
+    return path
+
+
+def rotation_error_deg(a, b):
+    return np.degrees(np.linalg.norm(Rotation.from_matrix(a.T @ b).as_rotvec()))
+
+
+def test_noise_free_imu_integrates_back_to_the_trajectory():
+    traj = Trajectory("handheld", 10.0, np.zeros(3), 1.5, 0.5, np.array([0.0, 1.0, 0.0]), seed=3)
+    body = Attached(traj, np.linalg.inv(default_imu_from_cam()))
+    t = np.arange(0.0, 10.0 + 1e-9, 1 / 200)
+    gyro, accel = imu_readings(body, t, GRAVITY_WORLD)
+    R, p, _ = integrate_imu(t, gyro, accel, body.rotation(t[:1])[0], body.position(t[:1])[0], velocity(body, t[:1])[0], GRAVITY_WORLD)
+    truth_R, truth_p = body.rotation(t[-1:])[0], body.position(t[-1:])[0]
+    assert rotation_error_deg(truth_R, R[-1]) < 0.05  # measured 2e-4 deg
+    assert np.linalg.norm(truth_p - p[-1]) < 5e-3  # measured about 1 mm
+
+
+def test_constant_rate_rotation_integrates_to_the_analytic_pose():
+    w = np.array([0.0, 0.0, 0.5])  # rad/s about z
+    t = np.linspace(0, 2.0, 401)
+    R = integrate_gyro(t, np.tile(w, (len(t), 1)))
+    np.testing.assert_allclose(R[-1], Rotation.from_rotvec(w * 2.0).as_matrix(), atol=1e-12)
+
+
+def test_accelerometer_at_rest_reads_minus_gravity():
+    class Still:
+        def position(self, t):
+            return np.zeros((len(np.atleast_1d(t)), 3))
+
+        def rotation(self, t):
+            return np.tile(np.eye(3), (len(np.atleast_1d(t)), 1, 1))
+
+    gyro, accel = imu_readings(Still(), np.array([0.0, 1.0]), GRAVITY_WORLD)
+    np.testing.assert_allclose(gyro, 0, atol=1e-12)
+    np.testing.assert_allclose(accel, [[0, 9.81, 0]] * 2, atol=1e-6)
+
+
+def test_noise_free_depth_reprojects_between_frames(toy_mesh_path):
+    mesh = load_mesh(toy_mesh_path)
+    sim = simulate(mesh, SimConfig(views=12, width=96, height=96, trajectory="orbit"))
+    cap = sim.capture
+    a, b = 0, 1
+    fx, fy, cx, cy = cap.intrinsics[a]
+    v, u = np.nonzero(cap.depths[a] > 0)
+    z = cap.depths[a][v, u]
+    cam_a = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1)
+    world = cam_a @ cap.world_from_cam[a][:3, :3].T + cap.world_from_cam[a][:3, 3]
+    b_from_world = np.linalg.inv(cap.world_from_cam[b])
+    cam_b = world @ b_from_world[:3, :3].T + b_from_world[:3, 3]
+    ub, vb = fx * cam_b[:, 0] / cam_b[:, 2] + cx - 0.5, fy * cam_b[:, 1] / cam_b[:, 2] + cy - 0.5
+    i0, j0 = np.floor(vb).astype(int), np.floor(ub).astype(int)
+    inside = (i0 >= 0) & (j0 >= 0) & (i0 < 95) & (j0 < 95)
+    db = cap.depths[b]
+    i0, j0, fu, fv, zb = i0[inside], j0[inside], (ub - np.floor(ub))[inside], (vb - np.floor(vb))[inside], cam_b[inside, 2]
+    corners = np.stack([db[i0, j0], db[i0, j0 + 1], db[i0 + 1, j0], db[i0 + 1, j0 + 1]], -1)
+    consistent = np.all(corners > 0, -1) & (np.ptp(corners, axis=-1) < 0.02)  # same surface around the point
+    bilinear = (corners[:, 0] * (1 - fu) * (1 - fv) + corners[:, 1] * fu * (1 - fv) + corners[:, 2] * (1 - fu) * fv + corners[:, 3] * fu * fv)
+    diff = np.abs(bilinear - zb)[consistent & (np.abs(bilinear - zb) < 0.05)]  # drop occluded points
+    assert len(diff) > 500
+    assert np.median(diff) < 1e-3
+
+
+def test_kinect_noise_grows_with_distance_and_drops_grazing_pixels():
+    rng = np.random.default_rng(0)
+    near, far = np.full((64, 64), 1.0), np.full((64, 64), 3.0)
+    facing = np.ones((64, 64))
+    n_near, n_far = kinect_depth(near, facing, 500.0, rng), kinect_depth(far, facing, 500.0, rng)
+    inner = (slice(1, -1), slice(1, -1))
+    assert np.std(n_near[inner]) < np.std(n_far[inner])
+    assert abs(np.std(n_far[inner]) - axial_sigma(3.0)) < 0.5 * axial_sigma(3.0) + 0.01  # plus quantisation
+    grazing = kinect_depth(near, np.full((64, 64), 0.05), 500.0, rng)
+    assert not grazing.any()
+
+
+def test_capture_files_round_trip(tmp_path, toy_mesh_path):
+    mesh = load_mesh(toy_mesh_path)
+    sim = simulate(mesh, SimConfig(views=10, width=32, height=32, trajectory="handheld", imu_noise="euroc", depth_noise="kinect", occluders=1, distractor=True))
+    write_capture(tmp_path / "cap", sim, mesh)
+    meta = json.loads((tmp_path / "cap" / "transforms.json").read_text())
+    assert meta["camera_axes"] == "opengl" and meta["imu_path"] == "imu.csv"
+    assert np.array(meta["imu_from_cam"]).shape == (4, 4) and meta["gravity_world"] == [0.0, -9.81, 0.0]
+    cap = load_capture(tmp_path / "cap")
+    np.testing.assert_allclose(cap.world_from_cam, sim.capture.world_from_cam, atol=1e-9)
+    np.testing.assert_allclose(cap.imu.gyro, sim.capture.imu.gyro, atol=1e-8)
+    np.testing.assert_allclose(cap.imu.timestamps, sim.capture.imu.timestamps, atol=1e-9)
+    assert cap.imu.timestamps[0] <= cap.timestamps[0] and cap.imu.timestamps[-1] >= cap.timestamps[-1]
+    t, poses = read_tum_trajectory(tmp_path / "cap" / "groundtruth.txt")
+    np.testing.assert_allclose(poses, sim.imu_world_from_body, atol=1e-6)
+    # world_from_imu = world_from_cam @ cam_from_imu at the frame times (frame k is IMU sample 20 k)
+    np.testing.assert_allclose(poses[20] @ np.array(meta["imu_from_cam"]), cap.world_from_cam[1], atol=1e-6)
+    for n in (32, 128):
+        occ = np.load(tmp_path / "cap" / f"occupancy_{n}.npz")
+        assert occ["occupancy"].shape == (n, n, n) and 0.05 < occ["occupancy"].mean() < 0.8
+    assert trimesh.load(tmp_path / "cap" / "gt_mesh.ply").faces.shape == mesh.faces.shape
+
+
+def test_mesh_normalisation_and_up_axis(toy_mesh_path):
+    y_up = load_mesh(toy_mesh_path)
+    lo, hi = y_up.vertices.min(0), y_up.vertices.max(0)
+    assert np.linalg.norm(hi - lo) == pytest.approx(1.0)
+    np.testing.assert_allclose(0.5 * (lo + hi), 0, atol=1e-12)
+    z_up = load_mesh(toy_mesh_path, up="z")  # the toy's y becomes -z... its z (0.4 m) becomes y
+    assert np.ptp(z_up.vertices[:, 1]) == pytest.approx(np.ptp(y_up.vertices[:, 2]))
+
+
+def test_bad_meshes(tmp_path):
+    (tmp_path / "empty.obj").write_text("")
+    (tmp_path / "points.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n")
+    for name in ("empty.obj", "points.ply", "absent.obj"):
+        with pytest.raises(VoxfuseError, match=name):
+            load_mesh(tmp_path / name)
+
+
+def test_bad_imu_rows_name_the_line(tmp_path):
+    good = "#timestamp [ns],wx,wy,wz,ax,ay,az\n0,0,0,0,0,0,9.8\n5000000,0,0,0,0,0,9.8\n10000000,0,0,0,0,0,9.8\n"
+    cases = {
+        "nan.csv": (good.replace("5000000,0,0,0,0,0,9.8", "5000000,0,nan,0,0,0,9.8"), "line 3: NaN"),
+        "back.csv": (good.replace("10000000", "1000"), "line 4: non-monotonic"),
+        "dup.csv": (good.replace("10000000", "5000000"), "line 4: duplicate"),
+    }
+    for name, (text, message) in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(VoxfuseError, match=message):
+            read_euroc_imu(tmp_path / name)
+
+
+def test_imu_must_cover_the_camera_frames(tmp_path, toy_mesh_path):
+    mesh = load_mesh(toy_mesh_path)
+    write_capture(tmp_path / "cap", simulate(mesh, SimConfig(views=5, width=16, height=16)), mesh)
+    meta_path = tmp_path / "cap" / "transforms.json"
+    meta = json.loads(meta_path.read_text())
+    meta["frames"][-1]["timestamp"] = 99.0
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(VoxfuseError, match="IMU covers"):
+        load_capture(tmp_path / "cap")
+
+
+def test_simulate_and_dataset_cli(tmp_path, toy_mesh_path, capsys):
+    assert main(["simulate", str(toy_mesh_path), "--out", str(tmp_path / "c"), "--views", "6", "--size", "16", "--trajectory", "sphere"]) == 0
+    assert not (tmp_path / "c" / "imu.csv").exists()  # random sphere views are not a path
+    meshes = tmp_path / "meshes"
+    for cat in ("chair", "table"):
+        (meshes / cat).mkdir(parents=True)
+        for k in range(3):
+            (meshes / cat / f"m{k}.obj").write_bytes(toy_mesh_path.read_bytes())
+    (meshes / "table" / "broken.off").write_text("OFF\n")
+    assert main(["dataset", "build", "--meshes", str(meshes), "--out", str(tmp_path / "ds"), "--views", "3", "--size", "16", "--test-fraction", "0.5"]) == 0
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert len(manifest["objects"]) == 6 and len(manifest["failed"]) == 1
+    assert sum(c["train"] + c["test"] for c in manifest["counts"].values()) == 6
+    first = [o["split"] for o in manifest["objects"]]
+    main(["dataset", "build", "--meshes", str(meshes), "--out", str(tmp_path / "ds2"), "--views", "3", "--size", "16", "--test-fraction", "0.5"])
+    assert first == [o["split"] for o in json.loads((tmp_path / "ds2" / "manifest.json").read_text())["objects"]]
+
+
+@requires_shared("euroc_imu_gt")
+def test_real_euroc_gyro_agrees_with_ground_truth_rotation():
+    from voxfuse.sensors.imu import gyro_vs_groundtruth
+
+    root = shared_data("euroc_imu_gt")
+    result = gyro_vs_groundtruth(next(root.rglob("EuRoC_IMU/V101.txt")), next(root.rglob("V101_GT.txt")))
+    # measured on V101: 0.23 deg per 50 ms frame interval raw (the gyro bias), 0.02 deg bias-corrected
+    assert result["median_error_deg_raw"] < 0.5
+    assert result["median_error_deg_bias_corrected"] < 0.05
