@@ -24,6 +24,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/lego.py --out bench_output
 	$(PY) benchmarks/render_speed.py --out bench_output
 	$(PY) benchmarks/redkitchen.py --out bench_output
+	$(PY) benchmarks/simulator.py --out bench_output
 
 clean:
 	rm -rf $(VENV) demo_output bench_output

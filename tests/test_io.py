@@ -116,3 +116,40 @@ def test_real_7scenes_redkitchen():
     assert len(cap.splits["test"]) == 38
     valid = cap.depths[cap.depths > 0]
     assert 0.8 < np.percentile(valid, 5) and np.percentile(valid, 95) < 3.0  # README: 0.93-2.81 m
+
+
+def write_tum(folder, n=4, missing=None):
+    """A TUM RGB-D fixture: 30 Hz colour, depth 5 ms later, ground truth at 100 Hz, accelerometer."""
+    (folder / "rgb").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    rgb_lines, depth_lines = ["# color images"], ["# depth maps"]
+    for k in range(n):
+        t = 1.0 + k / 30
+        Image.fromarray(np.full((6, 8, 3), 50 * k, np.uint8)).save(folder / "rgb" / f"{t:.6f}.png")
+        Image.fromarray(np.full((6, 8), 5000 * (k + 1), np.uint16)).save(folder / "depth" / f"{t + 0.005:.6f}.png")
+        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
+        depth_lines.append(f"{t + 0.005:.6f} depth/{t + 0.005:.6f}.png")
+    if missing:
+        rgb_lines.append(f"9.000000 rgb/{missing}")
+    (folder / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (folder / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    gt = ["# timestamp tx ty tz qx qy qz qw"] + [f"{0.9 + k / 100:.6f} {k / 100:.4f} 0 0 0 0 0 1" for k in range(40)]
+    (folder / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    acc = ["# accelerometer"] + [f"{0.95 + k / 100:.6f} 0 -9.8 0" for k in range(40)]
+    (folder / "accelerometer.txt").write_text("\n".join(acc) + "\n")
+    return folder
+
+
+def test_tum_fixture_association_and_depth_scale(tmp_path):
+    cap = load_capture(write_tum(tmp_path / "rgbd_dataset_freiburg1_xyz"))
+    assert detect_format(tmp_path / "rgbd_dataset_freiburg1_xyz") == "tum"
+    assert cap.n_frames == 4
+    np.testing.assert_allclose(cap.depths[:, 0, 0], [1.0, 2.0, 3.0, 4.0])  # 5000 units per metre
+    np.testing.assert_allclose(cap.intrinsics[0], [517.3, 516.5, 318.6, 255.3])  # freiburg1
+    np.testing.assert_allclose(cap.world_from_cam[1][0, 3], 0.13, atol=1e-9)  # nearest pose to t = 1.0333
+    assert cap.imu is not None and cap.imu.gyro is None and cap.imu.accel.shape == (40, 3)
+
+
+def test_tum_missing_listed_file_names_the_line(tmp_path):
+    with pytest.raises(VoxfuseError, match=r"rgb\.txt line 6: listed file rgb/gone\.png does not exist"):
+        load_capture(write_tum(tmp_path / "seq", missing="gone.png"))

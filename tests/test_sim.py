@@ -12,10 +12,11 @@ from voxfuse.io import load_capture
 from voxfuse.io.euroc import read_euroc_imu
 from voxfuse.io.tum import read_tum_trajectory
 from voxfuse.sensors.depth_noise import axial_sigma, kinect_depth
-from voxfuse.sensors.imu import integrate_gyro, integrate_imu
+from voxfuse.sensors.imu import integrate_gyro
+from voxfuse.sim.checks import depth_reprojection_error, imu_integration_error
 from voxfuse.sim.meshes import load_mesh
 from voxfuse.sim.simulate import GRAVITY_WORLD, SimConfig, default_imu_from_cam, simulate
-from voxfuse.sim.trajectory import Attached, Trajectory, imu_readings, velocity
+from voxfuse.sim.trajectory import Trajectory, imu_readings
 from voxfuse.sim.writer import write_capture
 
 
@@ -32,19 +33,11 @@ def toy_mesh_path(tmp_path_factory):
     return path
 
 
-def rotation_error_deg(a, b):
-    return np.degrees(np.linalg.norm(Rotation.from_matrix(a.T @ b).as_rotvec()))
-
-
 def test_noise_free_imu_integrates_back_to_the_trajectory():
     traj = Trajectory("handheld", 10.0, np.zeros(3), 1.5, 0.5, np.array([0.0, 1.0, 0.0]), seed=3)
-    body = Attached(traj, np.linalg.inv(default_imu_from_cam()))
-    t = np.arange(0.0, 10.0 + 1e-9, 1 / 200)
-    gyro, accel = imu_readings(body, t, GRAVITY_WORLD)
-    R, p, _ = integrate_imu(t, gyro, accel, body.rotation(t[:1])[0], body.position(t[:1])[0], velocity(body, t[:1])[0], GRAVITY_WORLD)
-    truth_R, truth_p = body.rotation(t[-1:])[0], body.position(t[-1:])[0]
-    assert rotation_error_deg(truth_R, R[-1]) < 0.05  # measured 2e-4 deg
-    assert np.linalg.norm(truth_p - p[-1]) < 5e-3  # measured about 1 mm
+    err = imu_integration_error(traj, default_imu_from_cam(), GRAVITY_WORLD, seconds=10.0, rate=200.0)
+    assert err["rotation_error_deg"] < 0.05  # measured 2e-4 deg
+    assert err["position_error_m"] < 5e-3  # measured about 1 mm
 
 
 def test_constant_rate_rotation_integrates_to_the_analytic_pose():
@@ -68,26 +61,8 @@ def test_accelerometer_at_rest_reads_minus_gravity():
 
 
 def test_noise_free_depth_reprojects_between_frames(toy_mesh_path):
-    mesh = load_mesh(toy_mesh_path)
-    sim = simulate(mesh, SimConfig(views=12, width=96, height=96, trajectory="orbit"))
-    cap = sim.capture
-    a, b = 0, 1
-    fx, fy, cx, cy = cap.intrinsics[a]
-    v, u = np.nonzero(cap.depths[a] > 0)
-    z = cap.depths[a][v, u]
-    cam_a = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1)
-    world = cam_a @ cap.world_from_cam[a][:3, :3].T + cap.world_from_cam[a][:3, 3]
-    b_from_world = np.linalg.inv(cap.world_from_cam[b])
-    cam_b = world @ b_from_world[:3, :3].T + b_from_world[:3, 3]
-    ub, vb = fx * cam_b[:, 0] / cam_b[:, 2] + cx - 0.5, fy * cam_b[:, 1] / cam_b[:, 2] + cy - 0.5
-    i0, j0 = np.floor(vb).astype(int), np.floor(ub).astype(int)
-    inside = (i0 >= 0) & (j0 >= 0) & (i0 < 95) & (j0 < 95)
-    db = cap.depths[b]
-    i0, j0, fu, fv, zb = i0[inside], j0[inside], (ub - np.floor(ub))[inside], (vb - np.floor(vb))[inside], cam_b[inside, 2]
-    corners = np.stack([db[i0, j0], db[i0, j0 + 1], db[i0 + 1, j0], db[i0 + 1, j0 + 1]], -1)
-    consistent = np.all(corners > 0, -1) & (np.ptp(corners, axis=-1) < 0.02)  # same surface around the point
-    bilinear = (corners[:, 0] * (1 - fu) * (1 - fv) + corners[:, 1] * fu * (1 - fv) + corners[:, 2] * (1 - fu) * fv + corners[:, 3] * fu * fv)
-    diff = np.abs(bilinear - zb)[consistent & (np.abs(bilinear - zb) < 0.05)]  # drop occluded points
+    sim = simulate(load_mesh(toy_mesh_path), SimConfig(views=12, width=96, height=96, trajectory="orbit"))
+    diff = depth_reprojection_error(sim.capture, 0, 1)
     assert len(diff) > 500
     assert np.median(diff) < 1e-3
 
@@ -194,3 +169,16 @@ def test_real_euroc_gyro_agrees_with_ground_truth_rotation():
     # measured on V101: 0.23 deg per 50 ms frame interval raw (the gyro bias), 0.02 deg bias-corrected
     assert result["median_error_deg_raw"] < 0.5
     assert result["median_error_deg_bias_corrected"] < 0.05
+
+
+@requires_shared("shapenet_chairs")
+def test_simulated_shapenet_chair_loads_and_fits(tmp_path):
+    obj = next(shared_data("shapenet_chairs").rglob("341c9b0583d31770492d9da2668ec34c/models/model_normalized.obj"))
+    capture = tmp_path / "chair"
+    assert main(["simulate", str(obj), "--out", str(capture), "--views", "24", "--size", "48", "--trajectory", "handheld",
+                 "--depth-noise", "kinect", "--imu-noise", "euroc"]) == 0
+    run = tmp_path / "run"
+    assert main(["train", str(capture), "--out", str(run), "--iters", "300", "--preset", "tiny", "--quiet"]) == 0
+    assert main(["eval", str(run)]) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["psnr"] > 18.0  # measured 22.4 dB on the 3 held-out 48x48 views

@@ -47,6 +47,11 @@ def z_from_t(t, dir_z_cam):
     return t * dir_z_cam
 
 
+def t_from_z(z, dir_z_cam):
+    """Inverse of :func:`z_from_t`: ``t = z / d_z``."""
+    return z / dir_z_cam
+
+
 def grid_vertex_coords(points, lo, voxel_size):
     """Continuous vertex coordinates of world points: ``u = (x - lo) / voxel_size``.
 

@@ -173,9 +173,10 @@ class Samples:
 class RenderOutput:
     """Per-ray results of volume rendering: rgb ``[n_rays, 3]``, depth (ray distance t, the expected
     termination ``sum_i w_i t_i``) ``[n_rays]``, opacity ``sum_i w_i`` ``[n_rays]``, and the per-sample
-    weights ``[n_samples]``."""
+    weights ``[n_samples]`` of the ``samples`` they were composited from (None after chunked rendering)."""
 
     rgb: torch.Tensor
     depth: torch.Tensor
     opacity: torch.Tensor
     weights: torch.Tensor
+    samples: Samples | None = None

@@ -45,7 +45,7 @@ def composite(
     color = torch.zeros(n, 3, dtype=rgb.dtype).index_add(0, ids, w[:, None] * rgb)
     if background is not None:
         color = color + (1.0 - opacity)[:, None] * background
-    return RenderOutput(rgb=color, depth=depth, opacity=opacity, weights=w)
+    return RenderOutput(rgb=color, depth=depth, opacity=opacity, weights=w, samples=samples)
 
 
 def composite_reference(samples: Samples, sigma, rgb, background=None) -> RenderOutput:

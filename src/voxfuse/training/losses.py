@@ -18,6 +18,20 @@ def depth_l1_loss(z_pred: torch.Tensor, z_gt: torch.Tensor) -> torch.Tensor:
     return torch.mean(torch.abs(z_pred[valid] - z_gt[valid]))
 
 
+def line_of_sight_loss(weights, sample_t, ray_ids, t_surface, margin: float) -> torch.Tensor:
+    """Weight outside a band around the measured surface, ``mean_r sum_i w_i [|t_i - t*_r| > margin]``
+    over rays with a measurement (``t* > 0``): weight in front of the surface is free space that
+    should be empty, weight behind it is hidden (the line-of-sight prior of DS-NeRF / Urban Radiance
+    Fields, in its simplest form). Example: one ray, t* = 2, margin 0.1, samples at t = 1 and 2 with
+    weights 0.3 and 0.6 -> 0.3."""
+    valid = t_surface > 0
+    if not bool(valid.any()):
+        return weights.sum() * 0.0
+    outside = (torch.abs(sample_t - t_surface[ray_ids]) > margin) & valid[ray_ids]
+    per_ray = torch.zeros_like(t_surface).index_add(0, ray_ids, weights * outside)
+    return per_ray[valid].mean()
+
+
 def opacity_entropy_loss(opacity: torch.Tensor) -> torch.Tensor:
     """``mean -(o log o + (1 - o) log(1 - o))``: pushes each ray to be fully opaque or fully clear
     (DirectVoxGO's background-entropy term), which removes the floaters that a colour-matching

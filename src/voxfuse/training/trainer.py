@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..conventions import z_from_t
+from ..conventions import t_from_z, z_from_t
 from ..fields.bounds import scene_bounds
 from ..fields.voxel_field import VoxelField
 from ..rendering.rays import capture_rays
@@ -24,7 +24,7 @@ from ..rendering.render import RenderSettings, render_rays
 from ..types import Capture, Rays
 from .checkpoint import BackgroundCheckpointer, save_checkpoint
 from .config import RunConfig
-from .losses import depth_l1_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
+from .losses import depth_l1_loss, line_of_sight_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
 from .scene import Background, FittedScene
 
@@ -182,6 +182,11 @@ def train_step(state: TrainState, data: TrainRays, cfg: RunConfig, lr_scale: flo
         loss = loss + t.entropy_weight * opacity_entropy_loss(out.opacity)
     if data.depth is not None and t.depth_weight > 0:
         loss = loss + t.depth_weight * depth_l1_loss(z_from_t(out.depth, rays.dir_z_cam), data.depth[idx])
+    if data.depth is not None and t.line_of_sight_weight > 0 and state.grown:
+        s = out.samples
+        margin = t.line_of_sight_margin_voxels * scene.field.voxel_size
+        t_star = t_from_z(data.depth[idx], rays.dir_z_cam)
+        loss = loss + t.line_of_sight_weight * line_of_sight_loss(out.weights, s.t, s.ray_ids, t_star, margin)
     state.opt_dense.zero_grad(set_to_none=True)
     loss.backward()
     state.opt_density.step(lr_scale)
