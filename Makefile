@@ -8,6 +8,9 @@ STAMP := $(VENV)/.installed
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (voxfuse needs Python 3.11)"; exit 1; }
+	@# Open3D (TSDF baseline) needs libusb-1.0 from the system.
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; } || \
+		{ echo "error: Open3D needs the system package libusb-1.0-0 (apt-get install libusb-1.0-0)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)

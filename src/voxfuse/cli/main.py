@@ -6,10 +6,11 @@ import argparse
 import sys
 
 from ..errors import VoxfuseError
-from . import dataset, demo, evaluate, render, simulate, train
+from . import dataset, demo, eval_geometry, evaluate, export, render, simulate, train, tsdf
 
 COMMANDS = {
     "train": train, "eval": evaluate, "render": render, "demo": demo, "simulate": simulate, "dataset": dataset,
+    "export": export, "eval-geometry": eval_geometry, "tsdf": tsdf,
 }
 
 

@@ -8,48 +8,24 @@ import json
 from pathlib import Path
 
 import numpy as np
-import trimesh
-from scipy import ndimage
 
 from ..conventions import opengl_from_opencv_pose
 from ..io.euroc import write_euroc_imu
 from ..io.images import write_depth_png, write_png
 from ..io.tum import write_tum_trajectory
+from ..voxels import voxelize
 from .meshes import ColoredMesh
 from .simulate import SimOutput
 
 OCCUPANCY_RESOLUTIONS = (32, 128)
 
 
-def surface_lattice(triangles: np.ndarray, spacing: float) -> np.ndarray:
-    """Points on triangles ``[F, 3, 3]`` at barycentric coordinates ``(a, b, m - a - b) / m`` with
-    ``m = ceil(longest edge / spacing)``: neighbouring points are at most ``spacing`` apart."""
-    edges = np.linalg.norm(triangles - np.roll(triangles, 1, axis=1), axis=-1).max(-1)
-    m_per_face = np.maximum(1, np.ceil(edges / spacing).astype(np.int64))
-    out = []
-    for m in np.unique(m_per_face):
-        a, b = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
-        keep = a + b <= m
-        bary = np.stack([a[keep], b[keep], m - a[keep] - b[keep]], -1) / m
-        out.append(np.einsum("kc,fcd->fkd", bary, triangles[m_per_face == m]).reshape(-1, 3))
-    return np.concatenate(out)
-
-
 def occupancy_grid(mesh: ColoredMesh, n: int) -> dict:
-    """Solid occupancy ``[n, n, n]`` in the binvox convention: the cube starts at the bounding-box
-    minimum ``lo`` with side ``scale`` = the longest bounding-box side; voxel ``(i, j, k)`` has centre
-    ``lo + (index + 0.5) / n * scale``. Surface voxels come from a lattice of points on every
-    triangle no more than half a voxel apart (so the shell has no gaps), the interior from hole filling (a shell
-    only where the mesh is not closed)."""
-    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    lo = tm.bounds[0]
-    scale = float(np.max(tm.bounds[1] - tm.bounds[0]))
-    voxel = scale / n
-    pts = surface_lattice(tm.vertices[tm.faces], 0.5 * voxel)
-    idx = np.clip(((pts - lo) / voxel).astype(np.int64), 0, n - 1)
-    grid = np.zeros((n, n, n), bool)
-    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return {"occupancy": ndimage.binary_fill_holes(grid), "lo": lo, "scale": scale}
+    """Ground-truth occupancy on the mesh's own binvox cube: ``lo`` = bounding-box minimum, ``scale`` =
+    the longest bounding-box side (see :func:`voxelize`)."""
+    lo = mesh.vertices.min(0)
+    scale = float(np.max(mesh.vertices.max(0) - lo))
+    return {"occupancy": voxelize(mesh.vertices, mesh.faces, lo, scale, n), "lo": lo, "scale": scale}
 
 
 def write_capture(out: Path, sim: SimOutput, mesh: ColoredMesh) -> Path:

@@ -1,0 +1,35 @@
+"""``voxfuse tsdf CAPTURE --out MESH.ply [--voxel-size V]``: the classical baseline."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..baselines.tsdf import tsdf_fuse
+from ..io import FORMATS, load_capture
+
+
+def add_parser(sub, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="fuse a capture's depth into a mesh with Open3D TSDF integration",
+        description="Fuse the training frames of CAPTURE (the same frames 'voxfuse train' fits) with "
+        "Open3D's VoxelBlockGrid TSDF integration and write the extracted coloured mesh.",
+    )
+    p.add_argument("capture", type=Path)
+    p.add_argument("--out", type=Path, required=True, metavar="MESH.ply")
+    p.add_argument("--voxel-size", type=float, default=0.01, metavar="V", help="voxel size in capture units (m)")
+    p.add_argument("--weight-threshold", type=float, default=1.0, help="minimum integration weight of a surface voxel")
+    p.add_argument("--format", choices=sorted(FORMATS))
+    p.add_argument("--downscale", type=int, default=1, metavar="N")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    capture = load_capture(args.capture, args.format, args.downscale)
+    t0 = time.perf_counter()
+    mesh = tsdf_fuse(capture, capture.splits["train"], args.voxel_size, weight_threshold=args.weight_threshold)
+    mesh.export(args.out)
+    print(f"fused {len(capture.splits['train'])} frames in {time.perf_counter() - t0:.1f} s: "
+          f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces -> {args.out}")
+    return 0
