@@ -68,6 +68,8 @@ class Capture:
         bounds: optional ``[2, 3]`` axis-aligned box (lo, hi) that holds the scene.
         frame_names: one name (file stem) per frame, used in reports.
         source: a short description of where the capture came from (format and folder).
+        masks: optional bool ``[N, H, W]``, True where the scene (the object) is, False where the
+            background shows through.
         imu: optional IMU stream; imu_from_cam: 4x4 extrinsic; gravity_world: 3-vector (m/s^2).
     """
 
@@ -82,6 +84,7 @@ class Capture:
     bounds: np.ndarray | None = None
     frame_names: list[str] = field(default_factory=list)
     source: str = ""
+    masks: np.ndarray | None = None
     imu: ImuSamples | None = None
     imu_from_cam: np.ndarray | None = None
     gravity_world: np.ndarray | None = None
@@ -121,6 +124,8 @@ class Capture:
             raise VoxfuseError(
                 f"{self.source}: depth maps are {self.depths.shape[1:]} but images are {self.images.shape[1:3]}"
             )
+        if self.masks is not None and self.masks.shape != self.images.shape[:3]:
+            raise VoxfuseError(f"{self.source}: masks are {self.masks.shape[1:]} but images are {self.images.shape[1:3]}")
         if self.imu is not None and self.timestamps is not None:
             self.imu.check_covers(float(self.timestamps.min()), float(self.timestamps.max()))
         for name, idx in self.splits.items():

@@ -10,7 +10,8 @@ With ``d(p, S)`` the distance from ``p`` to the nearest sample of ``S``:
   bounding-box diagonal for objects, 5 cm for rooms (diagonal over 3 m);
 * normal consistency: mean ``|n_p . n_q|`` over nearest pairs, both directions;
 * volumetric IoU at 32^3 (the 3D-R2N2 / Pix2Vox protocol) and 128^3 on the ground truth's binvox-style
-  cube (from its bounding-box minimum, side = its longest side).
+  cube (from its bounding-box minimum, side = its longest side); the prediction's surface (for a run,
+  its marching-cubes mesh) is voxelised like the ground truth (surface voxels + hole filling).
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def evaluate_geometry(pred, gt, threshold: float | None = None, resolution: int 
     simulated capture folder with ``gt_mesh.ply`` and ``occupancy_{32,128}.npz``)."""
     from pathlib import Path
 
-    from ..export.geometry import extract_mesh, occupancy_on_grid
+    from ..export.geometry import extract_mesh
     from ..training.scene import load_run
     from ..voxels import voxelize
 
@@ -124,14 +125,15 @@ def evaluate_geometry(pred, gt, threshold: float | None = None, resolution: int 
     if (pred / "checkpoint.pt").is_file():
         scene, _, _ = load_run(pred)
         pred_mesh = extract_mesh(scene, resolution, level)
-        occupancy = lambda g, n: occupancy_on_grid(scene, g["lo"], float(g["scale"]), n, level)  # noqa: E731
     elif pred.is_file():
         pred_mesh = _load_mesh_file(pred)
-        occupancy = lambda g, n: voxelize(pred_mesh.vertices, pred_mesh.faces, g["lo"], float(g["scale"]), n)  # noqa: E731
     else:
         raise VoxfuseError(f"{pred}: neither a run folder (with checkpoint.pt) nor a mesh file")
     metrics = surface_metrics(pred_mesh, gt_mesh, threshold)
     for n, g in sorted(gt_grids.items()):
-        metrics[f"iou_{n}"] = iou(occupancy(g, n), g["occupancy"].astype(bool))
+        # Both sides are voxelised the same way (surface + hole filling), so a field that is only a
+        # shell around the surface and a TSDF mesh are scored alike.
+        pred_occ = voxelize(pred_mesh.vertices, pred_mesh.faces, g["lo"], float(g["scale"]), n)
+        metrics[f"iou_{n}"] = iou(pred_occ, g["occupancy"].astype(bool))
     metrics.update(pred=str(pred), gt=str(gt), n_points=N_POINTS, pred_faces=int(len(pred_mesh.faces)))
     return metrics

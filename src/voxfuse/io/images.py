@@ -56,6 +56,13 @@ def read_depth(path: Path, metres_per_unit: float, invalid_values: tuple[int, ..
     return np.where(valid, raw * metres_per_unit, 0.0).astype(np.float32)
 
 
+def read_mask(path: Path) -> np.ndarray:
+    """Read a mask image as bool ``[H, W]``: True where the grey value (or alpha) is at least half."""
+    img = _open(path)
+    arr = np.asarray(img.convert("LA"), dtype=np.float32) / 255.0
+    return (arr[..., 0] if img.mode not in ("RGBA", "LA") else arr[..., 1]) >= 0.5
+
+
 def downscale_image(img: np.ndarray, factor: int) -> np.ndarray:
     """Box-filter ``[H, W, C]`` by an integer factor (crops H and W to multiples of it).
 

@@ -23,7 +23,7 @@ from ..errors import VoxfuseError
 from ..types import Capture
 from .common import holdout_splits, matrix4, read_json, scale_intrinsics
 from .euroc import read_euroc_imu
-from .images import downscale_depth, downscale_image, read_depth, read_rgb
+from .images import downscale_depth, downscale_image, read_depth, read_mask, read_rgb
 
 DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
 
@@ -59,7 +59,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
     if axes not in ("opengl", "opencv"):
         raise VoxfuseError(f"{meta_path}: camera_axes must be 'opengl' or 'opencv', got '{axes}'")
     depth_scale = float(meta.get("depth_unit_scale_factor", 1e-3))
-    images, depths, intr, dist, poses, stamps, names = [], [], [], [], [], [], []
+    images, depths, masks, intr, dist, poses, stamps, names = [], [], [], [], [], [], [], []
     for k, fr in enumerate(frames):
         where = f"{meta_path} frame {k}"
         if "file_path" not in fr or "transform_matrix" not in fr:
@@ -79,6 +79,12 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
             if depth.shape != (h, w):
                 raise VoxfuseError(f"{dpath}: depth is {depth.shape[1]}x{depth.shape[0]} but the image is {w}x{h}")
             depths.append(downscale_depth(depth, downscale))
+        if "mask_path" in fr:
+            mpath = folder / fr["mask_path"]
+            mask = read_mask(mpath)
+            if mask.shape != (h, w):
+                raise VoxfuseError(f"{mpath}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is {w}x{h}")
+            masks.append(downscale_depth(mask, downscale))
         pose = matrix4(fr["transform_matrix"], where)
         poses.append(opencv_from_opengl_pose(pose) if axes == "opengl" else pose)
         if "timestamp" in fr:
@@ -87,6 +93,8 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
     n = len(frames)
     if depths and len(depths) != n:
         raise VoxfuseError(f"{meta_path}: only {len(depths)} of {n} frames have 'depth_file_path'")
+    if masks and len(masks) != n:
+        raise VoxfuseError(f"{meta_path}: only {len(masks)} of {n} frames have 'mask_path'")
     if stamps and len(stamps) != n:
         raise VoxfuseError(f"{meta_path}: only {len(stamps)} of {n} frames have 'timestamp'")
     shapes = {im.shape for im in images}
@@ -115,6 +123,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
         intrinsics=np.stack(intr),
         world_from_cam=np.stack(poses),
         depths=np.stack(depths) if depths else None,
+        masks=np.stack(masks) if masks else None,
         distortion=distortion if np.any(distortion) else None,
         timestamps=np.array(stamps) if stamps else None,
         splits=splits,

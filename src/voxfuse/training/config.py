@@ -24,6 +24,7 @@ class TrainConfig:
     lr_final_ratio: float = 0.1  # exponential decay to this fraction at progress 1
     depth_weight: float = 0.1  # L1 on z-depth in metres, where the capture has depth
     entropy_weight: float = 0.01  # opacity entropy per ray (0 or 1, not in between)
+    mask_weight: float = 0.1  # (opacity - mask)^2 where the capture has object masks
     line_of_sight_weight: float = 0.1  # weight outside +-margin of the measured depth (depth captures)
     line_of_sight_margin_voxels: float = 2.0
     grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows

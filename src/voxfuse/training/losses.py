@@ -32,6 +32,11 @@ def line_of_sight_loss(weights, sample_t, ray_ids, t_surface, margin: float) -> 
     return per_ray[valid].mean()
 
 
+def mask_loss(opacity: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``mean (o - m)^2``: opacity should be 1 on the object's pixels and 0 where background shows."""
+    return torch.mean((opacity - mask.to(opacity.dtype)) ** 2)
+
+
 def opacity_entropy_loss(opacity: torch.Tensor) -> torch.Tensor:
     """``mean -(o log o + (1 - o) log(1 - o))``: pushes each ray to be fully opaque or fully clear
     (DirectVoxGO's background-entropy term), which removes the floaters that a colour-matching

@@ -24,7 +24,7 @@ from ..rendering.render import RenderSettings, render_rays
 from ..types import Capture, Rays
 from .checkpoint import BackgroundCheckpointer, save_checkpoint
 from .config import RunConfig
-from .losses import depth_l1_loss, line_of_sight_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
+from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
 from .scene import Background, FittedScene
 
@@ -39,6 +39,7 @@ class TrainRays:
     rays: Rays
     rgb: torch.Tensor
     depth: torch.Tensor | None
+    mask: torch.Tensor | None
 
     @classmethod
     def from_capture(cls, capture: Capture, indices) -> "TrainRays":
@@ -47,7 +48,10 @@ class TrainRays:
         depth = None
         if capture.depths is not None:
             depth = torch.from_numpy(np.ascontiguousarray(capture.depths[indices].reshape(-1), dtype=np.float32))
-        return cls(rays, rgb, depth)
+        mask = None
+        if capture.masks is not None:
+            mask = torch.from_numpy(np.ascontiguousarray(capture.masks[indices].reshape(-1)))
+        return cls(rays, rgb, depth, mask)
 
 
 @dataclass
@@ -180,6 +184,8 @@ def train_step(state: TrainState, data: TrainRays, cfg: RunConfig, lr_scale: flo
     loss = mse
     if t.entropy_weight > 0:
         loss = loss + t.entropy_weight * opacity_entropy_loss(out.opacity)
+    if data.mask is not None and t.mask_weight > 0:
+        loss = loss + t.mask_weight * mask_loss(out.opacity, data.mask[idx])
     if data.depth is not None and t.depth_weight > 0:
         loss = loss + t.depth_weight * depth_l1_loss(z_from_t(out.depth, rays.dir_z_cam), data.depth[idx])
     if data.depth is not None and t.line_of_sight_weight > 0 and state.grown:
