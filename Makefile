@@ -28,6 +28,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/render_speed.py --out bench_output
 	$(PY) benchmarks/redkitchen.py --out bench_output
 	$(PY) benchmarks/simulator.py --out bench_output
+	$(PY) benchmarks/chairs.py --out bench_output
+	$(PY) benchmarks/redkitchen_geometry.py --out bench_output
 
 clean:
 	rm -rf $(VENV) demo_output bench_output

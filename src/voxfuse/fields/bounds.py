@@ -44,14 +44,16 @@ def look_at_centre(world_from_cam: np.ndarray) -> np.ndarray:
 def scene_bounds(capture: Capture, indices, pad: float = 0.05) -> np.ndarray:
     """``[2, 3]`` box (lo, hi) holding the scene.
 
-    Order of preference: ``capture.bounds``; the box of the valid depth points (0.1 and 99.9
-    percentiles, padded by ``pad`` of the extent); for inward-looking captures without depth, a cube
-    about the cameras' common look-at point whose half size is ``min_i dist_i * tan(fov_i / 2)`` (the
-    largest cube every camera could see whole; the box is tightened during training).
+    Order of preference: ``capture.bounds``; for object captures (with masks) and captures without
+    depth, a cube about the cameras' common look-at point whose half size is
+    ``min_i dist_i * tan(fov_i / 2)`` (the largest cube every camera could see whole; the box is
+    tightened during training); otherwise the box of the valid depth points (0.1 and 99.9
+    percentiles, padded by ``pad`` of the extent). Depth alone is not trusted for objects: thin
+    parts such as chair legs are all edge pixels, which a structured-light sensor drops.
     """
     if capture.bounds is not None:
         return np.asarray(capture.bounds, np.float64)
-    if capture.depths is not None:
+    if capture.depths is not None and capture.masks is None:
         pts = depth_points(capture, indices)
         if len(pts) == 0:
             raise VoxfuseError(f"{capture.source}: the depth maps contain no valid pixels")
