@@ -93,3 +93,19 @@ def test_background_checkpoints_during_training(tmp_path, tiny_capture):
     trainer.fit(tiny_capture, cfg, tmp_path / "run", show_progress=False)
     assert load_checkpoint(tmp_path / "run")["it"] == 40
     assert not list((tmp_path / "run").glob(".checkpoint-*"))  # no temporary files left behind
+
+
+def test_depth_seeding_puts_density_on_the_measured_surface(tiny_capture):
+    from voxfuse.fields.bounds import depth_points
+
+    cfg = tiny_config(10)
+    cfg.train = dataclasses.replace(cfg.train, depth_seed_alpha=0.5)
+    field = trainer.initial_state(tiny_capture, cfg).scene.field
+    surface = torch.from_numpy(depth_points(tiny_capture, tiny_capture.splits["train"], max_points=2000).astype(np.float32))
+    with torch.no_grad():
+        alpha_surface = 1 - torch.exp(-field.sigma(surface) * field.step)
+    # every measured point sits inside a seeded cell: its step opacity is the seed's 0.5
+    assert torch.all(alpha_surface > 0.45)
+    unseeded = trainer.initial_state(tiny_capture, tiny_config(10)).scene.field
+    with torch.no_grad():
+        assert torch.all(1 - torch.exp(-unseeded.sigma(surface) * unseeded.step) < 1e-3)

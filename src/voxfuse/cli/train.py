@@ -37,6 +37,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--background", choices=["auto", "white", "black", "learned"],
                    help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned)")
     p.add_argument("--depth-weight", type=float, help="weight of the L1 depth loss (metres)")
+    p.add_argument("--depth-seed", type=float, metavar="ALPHA",
+                   help="start the density at step opacity ALPHA around the measured depth (0 = off, the default)")
     p.add_argument("--batch-rays", type=int, help="rays per iteration")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -55,6 +57,8 @@ def resolve_config(args) -> RunConfig:
         train["depth_weight"] = args.depth_weight
     if args.batch_rays is not None:
         train["batch_rays"] = args.batch_rays
+    if args.depth_seed is not None:
+        train["depth_seed_alpha"] = args.depth_seed
     if args.background is not None:
         train["background"] = args.background
     cfg.train = dataclasses.replace(cfg.train, **train)

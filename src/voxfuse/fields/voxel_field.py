@@ -83,6 +83,23 @@ class VoxelField:
         features = torch.zeros(*shape, cfg.n_features)
         return cls(cfg, lo, hi, density, features, make_decoder(cfg, gen))
 
+    def seed_density(self, points: np.ndarray, alpha: float) -> int:
+        """Raise the density at the 8 vertices around each world point so that one sample step there
+        has opacity ``alpha`` (``softplus(D + b) s / u = -log(1 - alpha)``, s = step); returns how many
+        vertices were set. Used to start fitting from measured depth."""
+        target = -math.log(1.0 - alpha) * self.density_unit / self.step
+        raw = math.log(math.expm1(target)) - self.shift
+        base = np.floor(grid_vertex_coords(points, self.lo, self.voxel_size)).astype(np.int64)
+        shape = np.array(self.shape)
+        grid = self.density.numpy()[..., 0]
+        hit = np.zeros(self.shape, bool)
+        for offset in np.ndindex(2, 2, 2):
+            idx = base + np.array(offset)
+            ok = np.all((idx >= 0) & (idx < shape), axis=1)
+            hit[tuple(idx[ok].T)] = True
+        grid[hit] = np.maximum(grid[hit], raw)
+        return int(hit.sum())
+
     def resampled(self, lo, hi, n_voxels: int) -> "VoxelField":
         """The same field on a new box / resolution: new vertices take the trilinear value of the old
         grids at their positions (points outside the old box take the nearest border value)."""

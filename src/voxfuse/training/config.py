@@ -24,6 +24,8 @@ class TrainConfig:
     lr_final_ratio: float = 0.1  # exponential decay to this fraction at progress 1
     depth_weight: float = 0.1  # L1 on z-depth in metres, where the capture has depth
     entropy_weight: float = 0.01  # opacity entropy per ray (0 or 1, not in between)
+    # Depth seeding: vertices around unprojected valid depth start at this step opacity (0 = off).
+    depth_seed_alpha: float = 0.0
     mask_weight: float = 0.1  # (opacity - mask)^2 where the capture has object masks
     line_of_sight_weight: float = 0.1  # weight outside +-margin of the measured depth (depth captures)
     line_of_sight_margin_voxels: float = 2.0

@@ -17,7 +17,7 @@ import torch
 from tqdm import tqdm
 
 from ..conventions import t_from_z, z_from_t
-from ..fields.bounds import scene_bounds
+from ..fields.bounds import depth_points, scene_bounds
 from ..fields.voxel_field import VoxelField
 from ..rendering.rays import capture_rays
 from ..rendering.render import RenderSettings, render_rays
@@ -88,6 +88,8 @@ def initial_state(capture: Capture, cfg: RunConfig) -> TrainState:
     bounds = np.asarray(cfg.bbox, np.float64).reshape(2, 3) if cfg.bbox else scene_bounds(capture, train_idx)
     field = VoxelField.create(cfg.grid, bounds[0], bounds[1], seed=cfg.train.seed)
     field.use_decoder = False  # coarse phase
+    if capture.depths is not None and cfg.train.depth_seed_alpha > 0:
+        field.seed_density(depth_points(capture, train_idx, seed=cfg.train.seed), cfg.train.depth_seed_alpha)
     mode = cfg.train.background
     if mode == "auto":
         mode = "fixed" if capture.background is not None else "learned"
