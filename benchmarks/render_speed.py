@@ -28,7 +28,7 @@ def main() -> None:
     args = p.parse_args()
     run = args.run or args.out / "lego_180s"
     scene, cfg, _ = load_run(run)
-    cap = capture_of_run(run, cfg)
+    cap = capture_of_run(cfg)
     test = cap.splits["test"]
     results = {}
     for scale in (1, 4):

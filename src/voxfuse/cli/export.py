@@ -38,7 +38,7 @@ def run(args) -> int:
         mesh.export(args.mesh)
         print(f"mesh: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces -> {args.mesh}")
     if args.points:
-        capture = capture_of_run(args.run_dir, cfg)
+        capture = capture_of_run(cfg)
         cloud = rendered_points(scene, capture, capture.splits["train"])
         cloud.export(args.points)
         print(f"points: {len(cloud.vertices)} -> {args.points}")

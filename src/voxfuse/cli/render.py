@@ -27,7 +27,7 @@ def add_parser(sub, name: str) -> None:
 
 def run(args) -> int:
     scene, cfg, _ = load_run(args.run_dir)
-    capture = capture_of_run(args.run_dir, cfg)
+    capture = capture_of_run(cfg)
     if args.orbit:
         poses = orbit_poses(capture.world_from_cam, args.orbit)
         intr = np.tile(capture.intrinsics[0], (args.orbit, 1))

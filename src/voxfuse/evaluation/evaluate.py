@@ -18,7 +18,8 @@ from .metrics import depth_metrics, image_metrics
 CONTACT_SHEET_ROWS = 6
 
 
-def capture_of_run(run_dir: Path, cfg) -> Capture:
+def capture_of_run(cfg) -> Capture:
+    """The capture a run was trained on, loaded as its config says (format, downscale)."""
     return load_capture(Path(cfg.capture), cfg.format, cfg.downscale)
 
 
@@ -76,7 +77,7 @@ def contact_sheet(renders, path: Path, rows: int = CONTACT_SHEET_ROWS) -> None:
 def evaluate_run(run_dir: Path, progress: bool = True) -> dict:
     run_dir = Path(run_dir)
     scene, cfg, state = load_run(run_dir)
-    capture = capture_of_run(run_dir, cfg)
+    capture = capture_of_run(cfg)
     metrics, renders = evaluate_scene(scene, capture, "test", progress)
     metrics["train_seconds"] = float(state["seconds"])
     metrics["train_iterations"] = int(state["it"])
