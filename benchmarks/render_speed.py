@@ -5,7 +5,6 @@ view (target <= 1 s), median over repeats along test cameras. Uses the run writt
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import statistics
 import sys

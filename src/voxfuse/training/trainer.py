@@ -6,7 +6,6 @@ growth with box tightening, occupancy refresh, time/iteration budgets and atomic
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass
