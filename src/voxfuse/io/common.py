@@ -48,3 +48,27 @@ def matrix4(value, where: str) -> np.ndarray:
     if m.shape != (4, 4):
         raise VoxfuseError(f"{where}: transform_matrix must be 4x4, got shape {m.shape}")
     return m
+
+
+def read_numeric_rows(path: Path, n_cols: int, columns: str) -> tuple[np.ndarray, list[int]]:
+    """Rows of ``n_cols`` numbers (comma- or space-separated, ``#`` comments) and the file line of
+    each row; a wrong count or a non-number is an error naming the line and the expected ``columns``."""
+    path = Path(path)
+    if not path.is_file():
+        raise VoxfuseError(f"{path}: file not found")
+    rows, linenos = [], []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != n_cols:
+            raise VoxfuseError(f"{path} line {lineno}: expected {n_cols} values ({columns}), got {len(parts)}")
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError:
+            raise VoxfuseError(f"{path} line {lineno}: not a number in '{line}'") from None
+        linenos.append(lineno)
+    if not rows:
+        raise VoxfuseError(f"{path}: no data rows")
+    return np.array(rows, np.float64), linenos

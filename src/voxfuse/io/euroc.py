@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import VoxfuseError
 from ..types import ImuSamples
+from .common import read_numeric_rows
 
 EUROC_IMU_HEADER = (
     "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
@@ -18,33 +19,10 @@ EUROC_IMU_HEADER = (
 )
 
 
-def _read_rows(path: Path, n_cols: int) -> tuple[np.ndarray, int]:
-    """Numeric rows of a CSV with '#' comments; returns (rows, file line of the first row)."""
-    path = Path(path)
-    if not path.is_file():
-        raise VoxfuseError(f"{path}: file not found")
-    rows, first_line = [], None
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = [p for p in line.replace(",", " ").split()]
-        if len(parts) != n_cols:
-            raise VoxfuseError(f"{path} line {lineno}: expected {n_cols} values, got {len(parts)}")
-        try:
-            rows.append([float(p) for p in parts])
-        except ValueError:
-            raise VoxfuseError(f"{path} line {lineno}: not a number in '{line}'") from None
-        first_line = first_line or lineno
-    if not rows:
-        raise VoxfuseError(f"{path}: no data rows")
-    return np.array(rows, np.float64), first_line
-
-
 def read_euroc_imu(path: Path) -> ImuSamples:
     """IMU samples with timestamps in seconds (ns / 1e9)."""
-    rows, first = _read_rows(path, 7)
-    return ImuSamples(rows[:, 0] * 1e-9, rows[:, 4:7], rows[:, 1:4], source=str(path)).validate(first)
+    rows, lines = read_numeric_rows(path, 7, "timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z")
+    return ImuSamples(rows[:, 0] * 1e-9, rows[:, 4:7], rows[:, 1:4], source=str(path)).validate(lines[0])
 
 
 def write_euroc_imu(path: Path, timestamps_s, gyro, accel) -> None:
@@ -57,12 +35,12 @@ def write_euroc_imu(path: Path, timestamps_s, gyro, accel) -> None:
 
 def read_euroc_cam_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Timestamps (s) and world_from_cam ``[n, 4, 4]`` (R_wc = R_cw^T of the stored quaternion)."""
-    rows, first = _read_rows(path, 8)
+    rows, lines = read_numeric_rows(path, 8, "timestamp [ns], p_x, p_y, p_z, q_w, q_x, q_y, q_z")
     if not np.all(np.isfinite(rows)):
-        raise VoxfuseError(f"{path} line {first + int(np.argmax(~np.all(np.isfinite(rows), 1)))}: NaN values")
+        raise VoxfuseError(f"{path} line {lines[int(np.argmax(~np.all(np.isfinite(rows), 1)))]}: NaN values")
     if np.any(np.diff(rows[:, 0]) <= 0):
         k = int(np.argmax(np.diff(rows[:, 0]) <= 0)) + 1
-        raise VoxfuseError(f"{path} line {first + k}: timestamps are not strictly increasing")
+        raise VoxfuseError(f"{path} line {lines[k]}: timestamps are not strictly increasing")
     r_cw = Rotation.from_quat(rows[:, [5, 6, 7, 4]]).as_matrix()  # scipy wants x, y, z, w
     pose = np.tile(np.eye(4), (len(rows), 1, 1))
     pose[:, :3, :3] = np.transpose(r_cw, (0, 2, 1))

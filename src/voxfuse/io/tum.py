@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import VoxfuseError
 from ..types import Capture, ImuSamples
-from .common import holdout_splits, scale_intrinsics
+from .common import holdout_splits, read_numeric_rows, scale_intrinsics
 from .images import downscale_depth, downscale_image, read_depth, read_rgb
 
 ASSOCIATION_TOLERANCE_S = 0.02
@@ -47,18 +47,7 @@ def _increasing(path: Path, linenos: list[int], times: np.ndarray) -> None:
 def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Timestamps ``[n]`` (s) and poses ``[n, 4, 4]`` from a TUM trajectory file."""
     path = Path(path)
-    linenos, rows = [], []
-    for lineno, parts in _lines(path):
-        if len(parts) != 8:
-            raise VoxfuseError(f"{path} line {lineno}: expected 't tx ty tz qx qy qz qw', got {len(parts)} values")
-        try:
-            rows.append([float(p) for p in parts])
-        except ValueError:
-            raise VoxfuseError(f"{path} line {lineno}: not a number") from None
-        linenos.append(lineno)
-    if not rows:
-        raise VoxfuseError(f"{path}: no poses")
-    rows = np.array(rows)
+    rows, linenos = read_numeric_rows(path, 8, "t tx ty tz qx qy qz qw")
     bad = ~np.all(np.isfinite(rows), axis=1)
     if bad.any():
         raise VoxfuseError(f"{path} line {linenos[int(np.argmax(bad))]}: NaN or infinite values")
@@ -109,18 +98,8 @@ def is_tum(folder: Path) -> bool:
 
 
 def read_tum_accelerometer(path: Path) -> ImuSamples:
-    linenos, rows = [], []
-    for lineno, parts in _lines(path):
-        if len(parts) != 4:
-            raise VoxfuseError(f"{path} line {lineno}: expected 'timestamp ax ay az'")
-        try:
-            rows.append([float(p) for p in parts])
-        except ValueError:
-            raise VoxfuseError(f"{path} line {lineno}: not a number") from None
-        linenos.append(lineno)
-    rows = np.array(rows).reshape(-1, 4)
-    imu = ImuSamples(rows[:, 0], rows[:, 1:4], None, source=str(path))
-    return imu.validate(linenos[0] if linenos else 1)
+    rows, linenos = read_numeric_rows(path, 4, "timestamp ax ay az")
+    return ImuSamples(rows[:, 0], rows[:, 1:4], None, source=str(path)).validate(linenos[0])
 
 
 def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
