@@ -23,7 +23,7 @@ from voxfuse.io import load_capture  # noqa: E402
 from voxfuse.rendering.rays import frame_rays  # noqa: E402
 from voxfuse.sim.meshes import ColoredMesh  # noqa: E402
 from voxfuse.sim.raycast import MeshScene  # noqa: E402
-from voxfuse.training.scene import load_run  # noqa: E402
+from voxfuse.runs import load_run  # noqa: E402
 
 
 def main() -> None:

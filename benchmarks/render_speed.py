@@ -15,8 +15,8 @@ from _common import REPO, machine, write_json
 
 sys.path.insert(0, str(REPO / "src"))
 
-from voxfuse.evaluation.evaluate import capture_of_run  # noqa: E402
-from voxfuse.training.scene import load_run  # noqa: E402
+from voxfuse.runs import capture_of_run  # noqa: E402
+from voxfuse.runs import load_run  # noqa: E402
 
 
 def main() -> None:

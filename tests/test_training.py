@@ -9,7 +9,7 @@ from voxfuse.rendering.interp import trilinear
 from voxfuse.training import trainer
 from voxfuse.training.checkpoint import load_checkpoint
 from voxfuse.training.config import RunConfig, preset
-from voxfuse.training.scene import load_run
+from voxfuse.runs import load_run
 
 
 def tiny_config(iters=300):

@@ -7,9 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VoxfuseError
-from ..evaluation.evaluate import capture_of_run
 from ..export.geometry import DEFAULT_LEVEL, extract_mesh, occupancy_on_grid, rendered_points
-from ..training.scene import load_run
+from ..runs import capture_of_run, load_run
 
 
 def add_parser(sub, name: str) -> None:

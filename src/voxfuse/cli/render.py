@@ -6,9 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..evaluation.evaluate import capture_of_run
 from ..export.renders import orbit_poses, render_views
-from ..training.scene import load_run
+from ..runs import capture_of_run, load_run
 
 
 def add_parser(sub, name: str) -> None:

@@ -9,18 +9,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..io import load_capture
 from ..io.images import write_png
-from ..training.scene import FittedScene, load_run
+from ..runs import FittedScene, capture_of_run, load_run
 from ..types import Capture
 from .metrics import depth_metrics, image_metrics
 
 CONTACT_SHEET_ROWS = 6
-
-
-def capture_of_run(cfg) -> Capture:
-    """The capture a run was trained on, loaded as its config says (format, downscale)."""
-    return load_capture(Path(cfg.capture), cfg.format, cfg.downscale)
 
 
 def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", progress: bool = False) -> dict:

@@ -15,7 +15,7 @@ from skimage.measure import marching_cubes
 
 from ..errors import VoxfuseError
 from ..rendering.rays import camera_dirs
-from ..training.scene import FittedScene
+from ..runs import FittedScene
 from ..types import Capture
 
 DEFAULT_LEVEL = 0.5

@@ -12,7 +12,7 @@ from tqdm import tqdm
 from ..conventions import opengl_from_opencv_pose
 from ..fields.bounds import look_at_centre
 from ..io.images import write_depth_png, write_png
-from ..training.scene import FittedScene
+from ..runs import FittedScene
 
 
 def orbit_poses(world_from_cam: np.ndarray, n: int) -> np.ndarray:

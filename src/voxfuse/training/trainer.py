@@ -25,7 +25,7 @@ from .checkpoint import BackgroundCheckpointer, save_checkpoint
 from .config import RunConfig
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
-from .scene import Background, FittedScene
+from ..runs import Background, FittedScene
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
 LOG_EVERY_S = 10.0

@@ -1,6 +1,8 @@
-"""A fitted scene: the field plus what rendering it needs (background, occupancy, settings).
+"""The fitted run: a scene (field plus what rendering it needs: background, occupancy, settings),
+loaded from a run folder together with the capture it was fitted to.
 
-This is what a run folder holds and what eval, render and the viewer use.
+``training/`` writes runs; ``eval``, ``render``, ``export``, streaming and the viewer read them
+through this module.
 """
 
 from __future__ import annotations
@@ -11,12 +13,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..fields.voxel_field import VoxelField
-from ..rendering.render import RenderSettings, render_chunked
-from ..rendering.rays import camera_dirs
-from ..types import Rays, RenderOutput
-from .checkpoint import load_checkpoint
-from .config import RunConfig
+from .fields.voxel_field import VoxelField
+from .rendering.render import RenderSettings, render_chunked
+from .rendering.rays import camera_dirs
+from .io import load_capture
+from .types import Capture, Rays, RenderOutput
+from .training.checkpoint import load_checkpoint
+from .training.config import RunConfig
 
 
 @dataclass
@@ -75,3 +78,8 @@ def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
     bg = Background(state["background"]["logits"], state["background"]["learned"])
     settings = RenderSettings(weight_threshold=cfg.train.render_weight_threshold)
     return FittedScene(field, bg, state["occupancy"], settings), cfg, state
+
+
+def capture_of_run(cfg: RunConfig) -> Capture:
+    """The capture a run was trained on, loaded as its config says (format, downscale)."""
+    return load_capture(Path(cfg.capture), cfg.format, cfg.downscale)
