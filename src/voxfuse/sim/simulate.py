@@ -13,14 +13,14 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from ..camera import look_at_pose, world_rays
 from ..io.common import holdout_splits
-from ..rendering.rays import camera_dirs
 from ..sensors.depth_noise import kinect_depth
 from ..sensors.imu_noise import IMU_PRESETS, add_imu_noise
 from ..types import Capture, ImuSamples
 from .meshes import ColoredMesh
 from .raycast import MeshScene, shade_lambertian
-from .trajectory import Attached, Trajectory, imu_readings, look_at
+from .trajectory import Attached, Trajectory, imu_readings
 
 GRAVITY_WORLD = np.array([0.0, -9.81, 0.0])
 UP = np.array([0.0, 1.0, 0.0])
@@ -76,10 +76,7 @@ def _sphere_poses(n: int, radius: float, rng: np.random.Generator) -> np.ndarray
     az = rng.uniform(0, 2 * np.pi, n)
     el = np.radians(rng.uniform(-10, 70, n))
     pos = radius * np.stack([np.cos(el) * np.cos(az), np.sin(el), np.cos(el) * np.sin(az)], -1)
-    pose = np.tile(np.eye(4), (n, 1, 1))
-    pose[:, :3, :3] = look_at(pos, np.zeros((1, 3)), UP[None])
-    pose[:, :3, 3] = pos
-    return pose
+    return look_at_pose(pos, np.zeros((1, 3)), UP[None])
 
 
 def _occluders(k: int, radius: float, rng: np.random.Generator) -> list[ColoredMesh]:
@@ -114,13 +111,11 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
         world_from_cam = traj.world_from_body(times)
     f = 0.5 * cfg.width / np.tan(np.radians(cfg.fov_deg) / 2)
     intr = np.array([f, f, cfg.width / 2, cfg.height / 2])
-    d_cam = camera_dirs(intr, cfg.height, cfg.width).reshape(-1, 3)
     static = MeshScene([mesh] + _occluders(cfg.occluders, radius, rng))
     background = np.asarray(cfg.background, np.float64)
     images, depths, masks, normals = [], [], [], []
     for k, pose in enumerate(world_from_cam):
-        dirs = d_cam @ pose[:3, :3].T
-        origins = np.broadcast_to(pose[:3, 3], dirs.shape).copy()
+        origins, dirs, dir_z_cam = world_rays(intr, pose, cfg.height, cfg.width)
         hits = static.cast(origins, dirs)
         if cfg.distractor:
             moving = MeshScene([_distractor(times[k], duration)]).cast(origins, dirs)
@@ -133,7 +128,7 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
             light = np.array([rng.normal(), abs(rng.normal()) + 0.3, rng.normal()])
             gain = rng.uniform(0.7, 1.2)
         rgb = np.clip(shade_lambertian(hits, light, AMBIENT, background / gain) * gain, 0, 1)
-        z = np.where(np.isfinite(hits.t), hits.t * d_cam[:, 2], 0.0).reshape(cfg.height, cfg.width)
+        z = np.where(np.isfinite(hits.t), hits.t * dir_z_cam, 0.0).reshape(cfg.height, cfg.width)
         if cfg.depth_noise == "kinect":
             cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)).reshape(z.shape)
             z = kinect_depth(z, cos_inc, f, rng)

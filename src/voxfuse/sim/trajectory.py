@@ -17,18 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..camera import look_at
+
 DIFF_STEP_S = 1e-4
-
-
-def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """``[n, 3, 3]`` rotations whose columns are the OpenCV camera axes (x right, y down, z to the
-    target) in world coordinates."""
-    z = target - position
-    z /= np.linalg.norm(z, axis=-1, keepdims=True)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=-1)
 
 
 @dataclass
