@@ -1,5 +1,5 @@
-"""IMU integration (the dead-reckoning reference used to check IMU streams; later the base of
-preintegration in pose fusion).
+"""IMU dead reckoning: the plain reference integrator that checks simulated IMU streams and
+gtsam's preintegration (voxfuse.poses.imu, the one pose fusion uses).
 
 Trapezoidal integration on SO(3) x R^3 with body-frame gyro ``w`` and specific force ``f``:
 ``R_{k+1} = R_k Exp((w_k + w_{k+1}) dt / 2)``, ``a_k = R_k f_k + g``,
@@ -39,12 +39,15 @@ def integrate_gyro(times, gyro) -> np.ndarray:
     return out
 
 
-#: EuRoC cam0 -> body (IMU) rotation, from T_BS in the EuRoC sensor.yaml.
-EUROC_BODY_FROM_CAM0 = np.array([
-    [0.0148655429818, -0.999880929698, 0.00414029679422],
-    [0.999557249008, 0.0149672133247, 0.025715529948],
-    [-0.0257744366974, 0.00375618835797, 0.999660727178],
+#: EuRoC cam0 -> body (IMU) extrinsic ``imu_from_cam0`` (4x4, metres), T_BS in the EuRoC sensor.yaml.
+EUROC_IMU_FROM_CAM0 = np.array([
+    [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+    [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+    [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+    [0.0, 0.0, 0.0, 1.0],
 ])
+#: Its rotation alone.
+EUROC_BODY_FROM_CAM0 = EUROC_IMU_FROM_CAM0[:3, :3]
 
 
 def gyro_vs_groundtruth(imu_csv, cam_gt_csv, body_from_cam=EUROC_BODY_FROM_CAM0, bias_frames: int = 200) -> dict:

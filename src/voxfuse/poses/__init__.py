@@ -1,0 +1,1 @@
+"""Camera poses from the sensors: IMU preintegration (imu.py), depth odometry and tracking."""
