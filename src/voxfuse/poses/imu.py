@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, R, V, X
+from gtsam.symbol_shorthand import B, G, R, V, X
 from scipy.spatial.transform import Rotation
 
 from ..errors import VoxfuseError
@@ -323,47 +323,82 @@ def estimate_bias(imu: ImuSamples, times: np.ndarray, world_from_imu: np.ndarray
     velocities at the poses free (or held at ``velocities`` ``[n, 3]`` when given) and one bias
     shared by all intervals (gtsam ``ImuFactor`` per pair, zero-mean bias priors of
     ``GYRO_BIAS_PRIOR_SIGMA`` and ``ACCEL_BIAS_PRIOR_SIGMA``), re-preintegrated about the estimate
-    ``iterations`` times. Needs at least 3 poses (2 intervals) unless velocities are given; the
-    accelerometer bias is observable once the poses constrain the acceleration, i.e. over several
-    intervals of a known path. ``world_from_imu``: ``[n, 4, 4]`` (with ``imu_from_cam``:
-    ``world_from_cam`` poses). Example: a still sensor whose accelerometer reads
-    ``(0.05, 0, 9.81)`` in a z-up world with the poses at rest gives an accelerometer bias
+    ``iterations`` times. Gravity is ``params``' (known). Needs at least 3 poses (2 intervals)
+    unless velocities are given; the accelerometer bias is observable once the poses constrain the
+    acceleration, i.e. over several intervals of a known path. ``world_from_imu``: ``[n, 4, 4]``
+    (with ``imu_from_cam``: ``world_from_cam`` poses). Example: a still sensor whose accelerometer
+    reads ``(0.05, 0, 9.81)`` in a z-up world with the poses at rest gives an accelerometer bias
     ``(0.05, 0, 0)``.
     """
+    return _solve_bias(imu, times, world_from_imu, params, imu_from_cam, velocities, iterations, False)[0]
+
+
+def estimate_gravity_and_bias(imu: ImuSamples, times: np.ndarray, world_from_imu: np.ndarray,
+                              params: gtsam.PreintegrationCombinedParams, imu_from_cam: np.ndarray | None = None,
+                              iterations: int = 2) -> tuple[gtsam.imuBias.ConstantBias, np.ndarray]:
+    """Constant bias and the world's gravity vector (m/s^2, magnitude ``|params.n_gravity|``) that
+    best explain a few given poses: :func:`estimate_bias` with the gravity direction free as well
+    (gtsam ``ImuFactorWithGravityDirection``, a ``Unit3``), i.e. visual-inertial initialisation
+    for poses in a world frame whose "down" is unknown or only roughly known (a tracker's first
+    camera frame, a motion-capture frame that is not quite level).
+
+    Gravity and accelerometer bias separate only when the sensor turns (the bias turns with the
+    body, gravity stays in the world), so give poses that rotate by tens of degrees. The start
+    guess is ``-mean_k R_k a_k`` (the mean specific force in the world, gravity up to the motion's
+    mean acceleration). Example: poses of a turning sensor in a world tilted by 3 deg return that
+    tilted gravity, and the bias as :func:`estimate_bias` would with the true gravity.
+    """
+    return _solve_bias(imu, times, world_from_imu, params, imu_from_cam, None, iterations, True)
+
+
+def _solve_bias(imu, times, world_from_imu, params, imu_from_cam, velocities, iterations, free_gravity):
     poses = _to_imu(world_from_imu, imu_from_cam)
     times = _check_times(times, len(poses), f"{imu.source}: IMU bias estimate")
     if velocities is None and len(poses) < 3:
         raise VoxfuseError(f"{imu.source}: an IMU bias estimate without velocities needs at least 3 poses")
-    constant_bias_params = gtsam.PreintegrationParams(params.n_gravity)  # ImuFactor: one bias, no random walk
+    g_world = np.asarray(params.n_gravity, np.float64)
+    magnitude = float(np.linalg.norm(g_world))
+    if free_gravity:
+        accel = np.stack([np.interp(times, imu.timestamps, imu.accel[:, i]) for i in range(3)], axis=1)
+        up = np.einsum("nij,nj->i", poses[:, :3, :3], accel)
+        g_world = -magnitude * up / np.linalg.norm(up)
+    constant_bias_params = gtsam.PreintegrationParams(g_world)  # ImuFactor: one bias, no random walk
     constant_bias_params.setGyroscopeCovariance(params.getGyroscopeCovariance())
     constant_bias_params.setAccelerometerCovariance(params.getAccelerometerCovariance())
     constant_bias_params.setIntegrationCovariance(params.getIntegrationCovariance())
     fixed = gtsam.noiseModel.Isotropic.Sigma(6, FIXED_POSE_SIGMA)
     bias_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[[ACCEL_BIAS_PRIOR_SIGMA] * 3, [GYRO_BIAS_PRIOR_SIGMA] * 3])
     if velocities is None:
-        dp = np.gradient(poses[:, :3, 3], times, axis=0)  # initial guess only
+        vel = np.gradient(poses[:, :3, 3], times, axis=0)  # initial guess only
     else:
-        dp = np.asarray(velocities, np.float64)
+        vel = np.asarray(velocities, np.float64)
     bias = gtsam.imuBias.ConstantBias()
     for _ in range(iterations):
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for k, pose in enumerate(poses):
             values.insert(X(k), gtsam.Pose3(pose))
-            values.insert(V(k), dp[k])
+            values.insert(V(k), vel[k])
             graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(pose), fixed))
             if velocities is not None:
-                graph.add(gtsam.PriorFactorVector(V(k), dp[k], gtsam.noiseModel.Isotropic.Sigma(3, FIXED_POSE_SIGMA)))
+                graph.add(gtsam.PriorFactorVector(V(k), vel[k], gtsam.noiseModel.Isotropic.Sigma(3, FIXED_POSE_SIGMA)))
         for k in range(len(poses) - 1):
             pim = gtsam.PreintegratedImuMeasurements(constant_bias_params, bias)
             for a, w, dt in zip(*_steps(imu, times[k], times[k + 1], bias)):
                 pim.integrateMeasurement(a, w, dt)
-            graph.add(gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(0), pim))
+            if free_gravity:
+                graph.add(gtsam.ImuFactorWithGravityDirection(X(k), V(k), X(k + 1), V(k + 1), B(0), G(0), pim, magnitude))
+            else:
+                graph.add(gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(0), pim))
         graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), bias_prior))
         values.insert(B(0), bias)
+        if free_gravity:
+            values.insert(G(0), gtsam.Unit3(g_world))
         result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
         bias = result.atConstantBias(B(0))
-        dp = np.stack([result.atVector(V(k)) for k in range(len(poses))])
-    return bias
+        vel = np.stack([result.atVector(V(k)) for k in range(len(poses))])
+        if free_gravity:
+            g_world = magnitude * np.asarray(result.atUnit3(G(0)).point3())
+    return bias, g_world
 
 
 def imu_factor(pose_i: int, vel_i: int, pose_j: int, vel_j: int, bias_i: int, bias_j: int,
