@@ -46,7 +46,7 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_c
     cfg = tiny_config(80)
     trainer.fit(tiny_capture, cfg, tmp_path / "straight", show_progress=False)
 
-    real_step = trainer.train_step
+    real_step = trainer.fit_step  # (the kernel warm-up before the clock calls train_step directly)
     calls = {"n": 0}
 
     def interrupted(*args, **kwargs):
@@ -55,12 +55,12 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_c
             raise KeyboardInterrupt
         return real_step(*args, **kwargs)
 
-    monkeypatch.setattr(trainer, "train_step", interrupted)
+    monkeypatch.setattr(trainer, "fit_step", interrupted)
     with pytest.raises(KeyboardInterrupt):
         trainer.fit(tiny_capture, cfg, tmp_path / "resumed", show_progress=False)
     saved = load_checkpoint(tmp_path / "resumed")
     assert saved["it"] == 44  # nothing after the last completed iteration is lost
-    monkeypatch.setattr(trainer, "train_step", real_step)
+    monkeypatch.setattr(trainer, "fit_step", real_step)
     trainer.fit(tiny_capture, RunConfig.from_dict(saved["config"]), tmp_path / "resumed", resume_from=saved, show_progress=False)
     for x, y in zip(_params(tmp_path / "straight")[:2], _params(tmp_path / "resumed")[:2]):
         assert torch.equal(x, y)
@@ -69,7 +69,7 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_c
 def test_growth_tightens_the_box_and_keeps_values(tiny_capture):
     cfg = tiny_config(100)
     state = trainer.initial_state(tiny_capture, cfg)
-    data = trainer.TrainRays.from_capture(tiny_capture, tiny_capture.splits["train"])
+    data = trainer.TrainFrames.from_capture(tiny_capture, tiny_capture.splits["train"])
     for _ in range(60):
         trainer.train_step(state, data, cfg, 1.0)
     old = state.scene.field

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
+import time
 from pathlib import Path
 
 from ..errors import VoxfuseError
@@ -39,6 +39,12 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--depth-seed", type=float, metavar="ALPHA",
                    help="start the density at step opacity ALPHA around the measured depth (0 = off, the default)")
     p.add_argument("--batch-rays", type=int, help="rays per iteration")
+    p.add_argument("--masks", choices=["auto", "on", "off"],
+                   help="object-mask loss: auto (use the capture's masks if it has them, the default), on (require them), "
+                   "off (ignore them: a depth camera gives no silhouettes)")
+    p.add_argument("--refine-poses", action="store_true",
+                   help="optimise a per-frame SE(3) correction of the training cameras with the field; writes "
+                   "RUN/refined_transforms.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -60,6 +66,10 @@ def resolve_config(args) -> RunConfig:
         train["depth_seed_alpha"] = args.depth_seed
     if args.background is not None:
         train["background"] = args.background
+    if args.masks is not None:
+        train["masks"] = args.masks
+    if args.refine_poses:
+        train["refine_poses"] = True
     cfg.train = dataclasses.replace(cfg.train, **train)
     cfg.capture = str(args.capture.resolve())
     cfg.format = args.format
@@ -69,6 +79,7 @@ def resolve_config(args) -> RunConfig:
 
 
 def run(args) -> int:
+    started_at = time.perf_counter()
     resume_from = None
     if args.resume:
         resume_from = load_checkpoint(args.out)
@@ -91,11 +102,13 @@ def run(args) -> int:
           f"{len(capture.splits['train'])} train / {len(capture.splits['test'])} test, "
           f"depth: {'yes' if capture.depths is not None else 'no'}")
     try:
-        summary = fit(capture, cfg, args.out, resume_from, show_progress=False if args.quiet else None)
+        summary = fit(capture, cfg, args.out, resume_from, show_progress=False if args.quiet else None, started_at=started_at)
     except KeyboardInterrupt:
         print(f"interrupted: checkpoint saved in {args.out}; continue with --resume", file=sys.stderr)
         return 130
-    print(json.dumps(summary))
-    print(f"trained {summary['iterations']} iterations in {summary['train_seconds']:.1f} s, "
-          f"train PSNR {summary['train_psnr']} dB; grid {summary['grid_shape']}; run in {args.out}")
-    return 0
+    for note in summary["warnings"]:
+        print(f"warning: {note}", file=sys.stderr)
+    print(f"trained {summary['iterations']} iterations in {summary['loop_seconds']:.1f} s (+ {summary['compile_seconds']:.1f} s "
+          f"compiling, {summary['wall_seconds']:.1f} s in all), train PSNR {summary['train_psnr']} dB; grid {summary['grid_shape']}; "
+          f"run in {args.out} (summary: train_summary.json)")
+    return 3 if summary["health"]["collapsed"] else 0

@@ -1,4 +1,5 @@
-"""Trilinear lookup in a channels-last vertex grid, differentiable with respect to the grid.
+"""Trilinear lookup in a channels-last vertex grid, differentiable with respect to the grid and,
+when they require it (joint pose refinement), the coordinates.
 
 Fast path: numba kernels (:mod:`voxfuse.rendering.kernels`) whose backward scatters only into
 the touched vertices, either into a dense gradient it returns (for autograd/gradcheck) or into a
@@ -63,6 +64,8 @@ class _Trilinear(torch.autograd.Function):
         kernels.trilinear_forward(g, c, out)
         ctx.sink = sink
         ctx.grid_shape = g.shape
+        ctx.grid = g if coords.requires_grad else None
+        ctx.coords_dtype = coords.dtype
         ctx.save_for_backward(torch.from_numpy(c))
         return torch.from_numpy(out)
 
@@ -71,13 +74,20 @@ class _Trilinear(torch.autograd.Function):
         (coords,) = ctx.saved_tensors
         go = np.ascontiguousarray(grad_out.numpy())
         c = coords.numpy()
+        grad_coords = None
+        if ctx.grid is not None and ctx.needs_input_grad[1]:
+            gc = np.empty_like(c)
+            kernels.trilinear_backward_coords(ctx.grid, c, go.astype(ctx.grid.dtype, copy=False), gc)
+            grad_coords = torch.from_numpy(gc).to(ctx.coords_dtype)
         if ctx.sink is not None:
             kernels.trilinear_backward(go.astype(ctx.sink.grad.dtype, copy=False), c, ctx.sink.grad, ctx.sink.touched)
-            return None, None, None, None
+            return None, grad_coords, None, None
+        if not ctx.needs_input_grad[0]:
+            return None, grad_coords, None, None
         dense = np.zeros(ctx.grid_shape, go.dtype)
         touched = np.zeros(ctx.grid_shape[:3], np.uint8)
         kernels.trilinear_backward(go, c, dense, touched)
-        return torch.from_numpy(dense), None, None, None
+        return torch.from_numpy(dense), grad_coords, None, None
 
 
 def trilinear(
@@ -87,10 +97,11 @@ def trilinear(
     channels (all by default).
 
     With a ``sink``, the grid gradient is accumulated there (and ``grid.grad`` stays empty).
-    The grid must be a contiguous CPU tensor; ``coords`` do not receive gradients.
+    The grid must be a contiguous CPU tensor. ``coords`` receive a gradient when they require one
+    (:func:`voxfuse.rendering.kernels.trilinear_backward_coords`).
     """
     channels = grid.shape[-1] if channels is None else channels
-    if not grid.requires_grad and sink is None:
+    if not grid.requires_grad and sink is None and not coords.requires_grad:
         with torch.no_grad():
             return _Trilinear.apply(grid, coords, None, channels)
     if sink is not None and not grid.requires_grad:

@@ -78,6 +78,35 @@ def trilinear_backward(grad_out, coords, grad_grid, touched):
                         grad_grid[i + di, j + dj, k + dk, c] += w * grad_out[n, c]
 
 
+@nb.njit(parallel=True, **_JIT)
+def trilinear_backward_coords(grid, coords, grad_out, grad_coords):
+    """Gradient of ``sum_c grad_out[n, c] * out[n, c]`` with respect to the vertex coordinates.
+
+    ``d out / d u_x = sum_{b,c} w_b(y) w_c(z) (grid[i+1, j+b, k+c] - grid[i, j+b, k+c])`` (and the
+    same for y, z); zero along an axis where the coordinate lies outside ``[0, n - 1]`` (clamped).
+    Example: a grid whose value is the x index has ``d out / d u_x = 1`` everywhere inside.
+    """
+    nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
+    nc = grad_out.shape[1]
+    for n in nb.prange(coords.shape[0]):
+        i, fx = _corner(coords[n, 0], nx)
+        j, fy = _corner(coords[n, 1], ny)
+        k, fz = _corner(coords[n, 2], nz)
+        gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+        sx, sy, sz = 0.0, 0.0, 0.0
+        for c in range(nc):
+            go = grad_out[n, c]
+            v000, v001, v010, v011 = grid[i, j, k, c], grid[i, j, k + 1, c], grid[i, j + 1, k, c], grid[i, j + 1, k + 1, c]
+            v100, v101, v110, v111 = grid[i + 1, j, k, c], grid[i + 1, j, k + 1, c], grid[i + 1, j + 1, k, c], grid[i + 1, j + 1, k + 1, c]
+            sx += go * (gy * gz * (v100 - v000) + gy * fz * (v101 - v001) + fy * gz * (v110 - v010) + fy * fz * (v111 - v011))
+            sy += go * (gx * gz * (v010 - v000) + gx * fz * (v011 - v001) + fx * gz * (v110 - v100) + fx * fz * (v111 - v101))
+            sz += go * (gx * gy * (v001 - v000) + gx * fy * (v011 - v010) + fx * gy * (v101 - v100) + fx * fy * (v111 - v110))
+        u = coords[n]
+        grad_coords[n, 0] = sx if 0.0 <= u[0] <= nx - 1 else 0.0
+        grad_coords[n, 1] = sy if 0.0 <= u[1] <= ny - 1 else 0.0
+        grad_coords[n, 2] = sz if 0.0 <= u[2] <= nz - 1 else 0.0
+
+
 @nb.njit(**_JIT)
 def _ray_box(ox, oy, oz, dx, dy, dz, lo, hi):
     """Entry and exit distances of a ray through the box [lo, hi] (slab method)."""

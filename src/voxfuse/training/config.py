@@ -27,9 +27,15 @@ class TrainConfig:
     # Depth seeding: vertices around unprojected valid depth start at this step opacity (0 = off).
     depth_seed_alpha: float = 0.0
     mask_weight: float = 0.1  # (opacity - mask)^2 where the capture has object masks
+    # Object masks are ground-truth silhouettes a depth camera does not give: auto = use them when
+    # the capture has them, on = require them, off = ignore them.
+    masks: str = "auto"
     line_of_sight_weight: float = 0.1  # weight outside +-margin of the measured depth (depth captures)
     line_of_sight_margin_voxels: float = 2.0
     grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows
+    # A phase (the coarse one, and each grid between two growths) also needs this many iterations
+    # (capped at its share of an iteration budget), so slow first iterations cannot skip it.
+    min_phase_iters: int = 100
     tighten_alpha: float = 1e-3  # at each growth the box shrinks to cells above this step opacity
     occupancy_every: int = 16
     # Coarse phase (before the first growth): every cell is sampled, every sample kept, the MLP off.
@@ -42,6 +48,11 @@ class TrainConfig:
     render_weight_threshold: float = 1e-3
     background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned
     seed: int = 0
+    # Joint pose refinement: per-frame SE(3) corrections of the training cameras (rad, scene
+    # units), from the first growth on; gyro_weight keeps relative rotations near the gyroscope's.
+    refine_poses: bool = False
+    lr_poses: float = 2e-3
+    gyro_weight: float = 1.0
     checkpoint_every_s: float = 10.0  # written on a background thread
 
 

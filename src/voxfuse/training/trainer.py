@@ -1,10 +1,16 @@
-"""The per-scene fitting loop: random rays from the training frames, the two-pass renderer, the
-photometric (+ depth) loss, lazy Adam on the grids and dense Adam on the decoder, coarse-to-fine
-growth with box tightening, occupancy refresh, time/iteration budgets and atomic checkpoints.
+"""The per-scene fit: random (frame, pixel) rays from the training frames at their current poses,
+the two-pass renderer, the photometric (+ depth, mask) loss, lazy Adam on the grids and dense Adam
+on the decoder (and optionally on per-frame pose corrections), coarse-to-fine growth with box
+tightening, occupancy refresh, time/iteration budgets and atomic checkpoints.
+
+:func:`fit_step` is one incremental step over a :class:`TrainState` passed in (schedule + update),
+which a stream calls between frames; :func:`fit` wraps it with compilation outside the budget,
+logging, checkpoints, the collapse check and the summary.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -16,41 +22,23 @@ import torch
 from tqdm import tqdm
 
 from ..conventions import t_from_z, z_from_t
+from ..errors import VoxfuseError
 from ..fields.bounds import depth_points, scene_bounds
 from ..fields.voxel_field import VoxelField
-from ..rendering.rays import capture_rays
 from ..rendering.render import RenderSettings, render_rays
-from ..types import Capture, Rays
+from ..runs import Background, FittedScene
+from ..types import Capture
 from .checkpoint import BackgroundCheckpointer, save_checkpoint
 from .config import RunConfig
+from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
-from ..runs import Background, FittedScene
+from .pose_refinement import PoseCorrections
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
+MIN_OCCUPIED_CELLS = 27  # fewer occupied cells than this at a growth: the box is kept, not tightened
 LOG_EVERY_S = 10.0
-
-
-@dataclass
-class TrainRays:
-    """Every training pixel as a ray with its targets (flat over frames)."""
-
-    rays: Rays
-    rgb: torch.Tensor
-    depth: torch.Tensor | None
-    mask: torch.Tensor | None
-
-    @classmethod
-    def from_capture(cls, capture: Capture, indices) -> "TrainRays":
-        rays = capture_rays(capture, indices)
-        rgb = torch.from_numpy(np.ascontiguousarray(capture.images[indices].reshape(-1, 3), dtype=np.float32))
-        depth = None
-        if capture.depths is not None:
-            depth = torch.from_numpy(np.ascontiguousarray(capture.depths[indices].reshape(-1), dtype=np.float32))
-        mask = None
-        if capture.masks is not None:
-            mask = torch.from_numpy(np.ascontiguousarray(capture.masks[indices].reshape(-1)))
-        return cls(rays, rgb, depth, mask)
+COLLAPSE_CHECK_RAYS = 8192
 
 
 @dataclass
@@ -64,6 +52,9 @@ class TrainState:
     seconds: float = 0.0
     grown: int = 0
     history: list | None = None
+    poses: PoseCorrections | None = None
+    it_at_growth: int = 0
+    notes: list | None = None  # warnings found during the fit (kept in the summary)
 
 
 def _dense_optimiser(cfg: RunConfig, field: VoxelField, bg: Background) -> torch.optim.Adam:
@@ -80,6 +71,16 @@ def _grid_optimisers(cfg: RunConfig, field: VoxelField) -> tuple[SparseGridAdam,
         SparseGridAdam(field.density, field.density_sink, cfg.train.lr_density),
         SparseGridAdam(field.features, field.feature_sink, cfg.train.lr_features),
     )
+
+
+def use_masks(capture: Capture, cfg: RunConfig) -> bool:
+    """Whether the mask loss is on: ``masks`` auto (when the capture has masks), on (required), off."""
+    mode = cfg.train.masks
+    if mode not in ("auto", "on", "off"):
+        raise VoxfuseError(f"masks must be auto, on or off, not {mode!r}")
+    if mode == "on" and capture.masks is None:
+        raise VoxfuseError(f"{capture.source}: --masks on, but the capture has no object masks (nerfstudio mask_path)")
+    return mode != "off" and capture.masks is not None and cfg.train.mask_weight > 0
 
 
 def initial_state(capture: Capture, cfg: RunConfig) -> TrainState:
@@ -100,7 +101,9 @@ def initial_state(capture: Capture, cfg: RunConfig) -> TrainState:
     }[mode]()
     scene = FittedScene(field, bg, field.occupancy(0.0), RenderSettings(weight_threshold=0.0))
     opt_d, opt_f = _grid_optimisers(cfg, field)
-    return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(cfg.train.seed), history=[])
+    poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses) if cfg.train.refine_poses else None
+    return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(cfg.train.seed),
+                      history=[], poses=poses, notes=[])
 
 
 def state_dict(state: TrainState, cfg: RunConfig) -> dict:
@@ -117,11 +120,14 @@ def state_dict(state: TrainState, cfg: RunConfig) -> dict:
         "it": state.it,
         "seconds": state.seconds,
         "grown": state.grown,
+        "it_at_growth": state.it_at_growth,
         "history": state.history,
+        "notes": state.notes,
+        "poses": None if state.poses is None else state.poses.state(),
     }
 
 
-def restore_state(saved: dict, cfg: RunConfig) -> TrainState:
+def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
     field = VoxelField.from_state(cfg.grid, saved["field"])
     bg = Background(saved["background"]["logits"].clone().requires_grad_(saved["background"]["learned"]), saved["background"]["learned"])
     threshold = cfg.train.weight_threshold if saved["grown"] else 0.0
@@ -133,7 +139,11 @@ def restore_state(saved: dict, cfg: RunConfig) -> TrainState:
     opt_dense.load_state_dict(saved["opt_dense"])
     rng = np.random.default_rng()
     rng.bit_generator.state = saved["rng"]
-    return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"])
+    poses = None
+    if cfg.train.refine_poses:
+        poses = PoseCorrections(capture.world_from_cam[capture.splits["train"]], cfg.train.lr_poses, saved.get("poses"))
+    return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
+                      poses, saved.get("it_at_growth", 0), saved.get("notes", []))
 
 
 def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
@@ -145,9 +155,11 @@ def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
 
 
 def tightened_box(field: VoxelField, alpha: float) -> np.ndarray | None:
-    """The box of cells whose opacity exceeds ``alpha``, padded by BORDER_VOXELS; None if empty."""
+    """The box of cells whose opacity exceeds ``alpha``, padded by BORDER_VOXELS; None if fewer than
+    MIN_OCCUPIED_CELLS cells are occupied (an unfitted or collapsed field: tightening would leave
+    nothing)."""
     occ = field.occupancy(alpha)
-    if not occ.any():
+    if occ.sum() < MIN_OCCUPIED_CELLS:
         return None
     idx = np.argwhere(occ)
     lo = field.lo + (idx.min(0) - BORDER_VOXELS) * field.voxel_size
@@ -163,6 +175,7 @@ def grow(state: TrainState, cfg: RunConfig) -> None:
     old = state.scene.field
     box = tightened_box(old, t.tighten_alpha)
     if box is None:
+        state.notes.append(f"growth {state.grown} at iteration {state.it}: fewer than {MIN_OCCUPIED_CELLS} occupied cells, box kept")
         box = np.stack([old.lo, old.hi])
     field = old.resampled(box[0], box[1], n_voxels)
     field.use_decoder = True
@@ -171,28 +184,51 @@ def grow(state: TrainState, cfg: RunConfig) -> None:
     state.scene.occupancy = field.occupancy(t.occupancy_alpha)
     state.opt_density, state.opt_features = _grid_optimisers(cfg, field)
     state.opt_density.step_count = state.opt_features.step_count = state.it
+    state.it_at_growth = state.it
 
 
-def train_step(state: TrainState, data: TrainRays, cfg: RunConfig, lr_scale: float) -> tuple[float, float]:
+def growth_due(state: TrainState, cfg: RunConfig, progress: float) -> bool:
+    """The next growth is due when ``progress`` passed its point and the current phase has had
+    ``min_phase_iters`` iterations (capped at the phase's share of an iteration budget)."""
+    t = cfg.train
+    k = state.grown
+    if k >= len(t.grow_at) or progress < t.grow_at[k]:
+        return False
+    share = (t.grow_at[k] - (t.grow_at[k - 1] if k else 0.0)) * t.iters
+    return state.it - state.it_at_growth >= min(t.min_phase_iters, int(share))
+
+
+def current_poses(state: TrainState, data: TrainFrames) -> torch.Tensor:
+    """``world_from_cam`` of the training frames: given, or corrected (refinement starts after the
+    coarse phase, once there is a surface to align to)."""
+    if state.poses is not None and state.grown:
+        return state.poses.poses()
+    return data.given_poses()
+
+
+def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: float) -> tuple[float, float]:
     """One iteration; returns (loss, photometric MSE)."""
     t = cfg.train
     scene = state.scene
-    idx = torch.from_numpy(state.rng.integers(0, len(data.rays), t.batch_rays))
+    flat = state.rng.integers(0, len(data), t.batch_rays)
     offsets = state.rng.random(t.batch_rays)
-    rays = data.rays[idx]
+    rows = torch.from_numpy(flat // data.pixels_per_frame)
+    pixels = torch.from_numpy(flat % data.pixels_per_frame)
+    rays = data.rays(rows, pixels, current_poses(state, data))
+    rgb_gt, depth_gt, mask_gt = data.targets(rows, pixels)
     out = render_rays(scene.field, rays, scene.occupancy, scene.background.rgb(), scene.settings, offsets)
-    mse = photometric_loss(out.rgb, data.rgb[idx])
+    mse = photometric_loss(out.rgb, rgb_gt)
     loss = mse
     if t.entropy_weight > 0:
         loss = loss + t.entropy_weight * opacity_entropy_loss(out.opacity)
-    if data.mask is not None and t.mask_weight > 0:
-        loss = loss + t.mask_weight * mask_loss(out.opacity, data.mask[idx])
-    if data.depth is not None and t.depth_weight > 0:
-        loss = loss + t.depth_weight * depth_l1_loss(z_from_t(out.depth, rays.dir_z_cam), data.depth[idx])
-    if data.depth is not None and t.line_of_sight_weight > 0 and state.grown:
+    if mask_gt is not None:
+        loss = loss + t.mask_weight * mask_loss(out.opacity, mask_gt)
+    if depth_gt is not None and t.depth_weight > 0:
+        loss = loss + t.depth_weight * depth_l1_loss(z_from_t(out.depth, rays.dir_z_cam), depth_gt)
+    if depth_gt is not None and t.line_of_sight_weight > 0 and state.grown:
         s = out.samples
         margin = t.line_of_sight_margin_voxels * scene.field.voxel_size
-        t_star = t_from_z(data.depth[idx], rays.dir_z_cam)
+        t_star = t_from_z(depth_gt, rays.dir_z_cam)
         loss = loss + t.line_of_sight_weight * line_of_sight_loss(out.weights, s.t, s.ray_ids, t_star, margin)
     state.opt_dense.zero_grad(set_to_none=True)
     loss.backward()
@@ -201,7 +237,66 @@ def train_step(state: TrainState, data: TrainRays, cfg: RunConfig, lr_scale: flo
     for group in state.opt_dense.param_groups:
         group["lr"] = group["initial_lr"] * lr_scale
     state.opt_dense.step()
+    if state.poses is not None and state.grown:
+        state.poses.step(lr_scale)
     return float(loss.detach()), float(mse.detach())
+
+
+def fit_step(state: TrainState, data: TrainFrames, cfg: RunConfig, progress: float) -> tuple[float, float]:
+    """One incremental step at budget fraction ``progress``: growth when due, occupancy refresh,
+    one update. Returns (loss, photometric MSE)."""
+    t = cfg.train
+    while growth_due(state, cfg, progress):
+        grow(state, cfg)
+    if state.grown and state.it % t.occupancy_every == 0:
+        state.scene.occupancy = state.scene.field.occupancy(t.occupancy_alpha)
+    out = train_step(state, data, cfg, t.lr_final_ratio**progress)
+    state.it += 1
+    return out
+
+
+def compile_kernels(capture: Capture, cfg: RunConfig) -> float:
+    """Run the whole step (coarse, growth, fine) on a tiny throwaway field so that every numba
+    kernel is compiled (or loaded from its cache) before the budget's clock starts; returns the
+    seconds it took. The real state is untouched."""
+    t0 = time.perf_counter()
+    tiny = RunConfig.from_dict(cfg.to_dict())
+    tiny.grid = dataclasses.replace(tiny.grid, n_voxels_start=6**3, n_voxels_end=8**3)
+    tiny.train = dataclasses.replace(tiny.train, batch_rays=64, depth_seed_alpha=0.0, grow_at=(0.0,), min_phase_iters=0)
+    idx = capture.splits["train"][:2]
+    sub = dataclasses.replace(capture, splits={"train": idx, "test": idx})
+    state = initial_state(sub, tiny)
+    data = TrainFrames.from_capture(sub, idx, use_masks(sub, tiny))
+    train_step(state, data, tiny, 1.0)
+    grow(state, tiny)
+    train_step(state, data, tiny, 1.0)
+    return time.perf_counter() - t0
+
+
+def collapse_check(state: TrainState, data: TrainFrames) -> dict:
+    """Mean opacity and PSNR on random training rays, against the PSNR of the background alone.
+
+    A fit whose opacity is near zero everywhere, or that renders no better than its background
+    colour (by 0.5 dB), has collapsed; the returned dict says so (``collapsed``) and why.
+    """
+    rng = np.random.default_rng(1)
+    flat = rng.integers(0, len(data), min(COLLAPSE_CHECK_RAYS, len(data)))
+    rows, pixels = torch.from_numpy(flat // data.pixels_per_frame), torch.from_numpy(flat % data.pixels_per_frame)
+    with torch.no_grad():
+        rays = data.rays(rows, pixels, current_poses(state, data))
+        out = state.scene.render_rays(rays)
+        rgb_gt = data.targets(rows, pixels)[0]
+        bg = state.scene.background.rgb().detach()
+        psnr = psnr_from_mse(float(photometric_loss(out.rgb, rgb_gt)))
+        psnr_bg = psnr_from_mse(float(photometric_loss(bg.expand_as(rgb_gt), rgb_gt)))
+    opacity = float(out.opacity.mean())
+    reasons = []
+    if opacity < 0.01:
+        reasons.append(f"mean opacity {opacity:.4f} on training rays (the field is empty)")
+    if psnr < psnr_bg + 0.5:
+        reasons.append(f"train PSNR {psnr:.2f} dB is no better than the background colour alone ({psnr_bg:.2f} dB)")
+    return {"mean_opacity": round(opacity, 4), "train_psnr_rendered": round(psnr, 3), "background_psnr": round(psnr_bg, 3),
+            "collapsed": bool(reasons), "reasons": reasons}
 
 
 def fit(
@@ -210,16 +305,25 @@ def fit(
     run_dir: Path,
     resume_from: dict | None = None,
     show_progress: bool | None = None,
+    started_at: float | None = None,
 ) -> dict:
     """Fit a field to ``capture``'s training frames; write checkpoints, config and history to
-    ``run_dir``; return a summary. ``resume_from`` is a loaded checkpoint to continue from."""
+    ``run_dir``; return a summary. ``resume_from`` is a loaded checkpoint to continue from;
+    ``started_at`` (``time.perf_counter()``) is when the user's command started, for the wall time.
+
+    The budget's clock starts after the kernels are compiled (:func:`compile_kernels`, reported as
+    ``compile_seconds``), so a first run on an empty kernel cache fits as well as any later one."""
+    wall0 = time.perf_counter() if started_at is None else started_at
+    fit0 = time.perf_counter()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg))
+    compile_seconds = compile_kernels(capture, cfg)
     torch.manual_seed(cfg.train.seed)
-    data = TrainRays.from_capture(capture, capture.splits["train"])
-    state = restore_state(resume_from, cfg) if resume_from else initial_state(capture, cfg)
+    state = restore_state(resume_from, cfg, capture) if resume_from else initial_state(capture, cfg)
     t = cfg.train
+    setup_seconds = time.perf_counter() - fit0 - compile_seconds
     start = time.perf_counter() - state.seconds
     last_save = time.perf_counter()
     writer = BackgroundCheckpointer(run_dir)
@@ -235,12 +339,7 @@ def fit(
             prog = progress_of(cfg, state.it, state.seconds)
             if prog >= 1.0:
                 break
-            while state.grown < len(t.grow_at) and prog >= t.grow_at[state.grown]:
-                grow(state, cfg)
-            if state.grown and state.it % t.occupancy_every == 0:
-                state.scene.occupancy = state.scene.field.occupancy(t.occupancy_alpha)
-            loss, mse = train_step(state, data, cfg, t.lr_final_ratio**prog)
-            state.it += 1
+            loss, mse = fit_step(state, data, cfg, prog)
             ema_mse = mse if ema_mse is None else 0.9 * ema_mse + 0.1 * mse
             if state.it % 25 == 0:
                 now = time.perf_counter()
@@ -265,6 +364,14 @@ def fit(
     bar.close()
     writer.close()
     save_checkpoint(run_dir, state_dict(state, cfg))
+    if state.grown < len(t.grow_at):
+        state.notes.append(f"the budget ended after {state.grown} of {len(t.grow_at)} growths ({state.it} iterations): "
+                           "a larger budget would fit better")
+    health = collapse_check(state, data)
+    if health["collapsed"]:
+        state.notes.append("the field collapsed: " + "; ".join(health["reasons"]))
+    if state.poses is not None:
+        np.save(run_dir / "refined_poses.npy", state.poses.refined())  # TODO(lead): refined_transforms.json
     summary = {
         "iterations": state.it,
         "train_seconds": round(state.seconds, 2),
@@ -272,6 +379,13 @@ def fit(
         "grid_shape": list(state.scene.field.shape),
         "bounds": [state.scene.field.lo.tolist(), state.scene.field.hi.tolist()],
         "n_train_frames": int(len(capture.splits["train"])),
+        "growths": state.grown,
+        "setup_seconds": round(setup_seconds, 2),
+        "compile_seconds": round(compile_seconds, 2),
+        "loop_seconds": round(state.seconds, 2),
+        "wall_seconds": round(time.perf_counter() - wall0, 2),
+        "health": health,
+        "warnings": list(state.notes),
     }
     (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
     (run_dir / "history.json").write_text(json.dumps(state.history))

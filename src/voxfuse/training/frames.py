@@ -1,0 +1,83 @@
+"""Training pixels kept per frame, turned into rays from the frame's *current* pose at each step.
+
+A batch is a set of (frame id, pixel) pairs. The camera-frame direction of each pixel depends only
+on the intrinsics (and distortion), so it is computed once; the world ray is built per step,
+
+    ``d_world = R_f d_cam``,  ``o = t_f``  with ``world_from_cam_f = [R_f | t_f]``,
+
+so that poses may change during a fit (joint pose refinement, a stream's tracker) and gradients
+reach them when the poses require it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..camera import camera_dirs
+from ..types import Capture, Rays
+
+
+def _tensor(a, dtype=np.float32) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=dtype))
+
+
+@dataclass
+class TrainFrames:
+    """The training frames of a capture: targets and camera directions per pixel.
+
+    frame_ids: capture frame index of each row ``[F]``; dirs_cam: ``[F, H*W, 3]`` unit directions
+    in the camera; rgb ``[F, H*W, 3]``; depth ``[F, H*W]`` z-depth (0 = invalid) or None; mask
+    ``[F, H*W]`` bool or None; world_from_cam: the given poses ``[F, 4, 4]`` (float64 numpy).
+    """
+
+    frame_ids: np.ndarray
+    dirs_cam: torch.Tensor
+    rgb: torch.Tensor
+    depth: torch.Tensor | None
+    mask: torch.Tensor | None
+    world_from_cam: np.ndarray
+
+    @classmethod
+    def from_capture(cls, capture: Capture, indices, use_masks: bool = True) -> "TrainFrames":
+        idx = np.asarray(indices, np.int64)
+        h, w = capture.height, capture.width
+        dirs = np.stack([
+            camera_dirs(capture.intrinsics[i], h, w, None if capture.distortion is None else capture.distortion[i]).reshape(-1, 3)
+            for i in idx
+        ])
+        depth = None if capture.depths is None else _tensor(capture.depths[idx].reshape(len(idx), -1))
+        mask = None
+        if use_masks and capture.masks is not None:
+            mask = torch.from_numpy(np.ascontiguousarray(capture.masks[idx].reshape(len(idx), -1)))
+        return cls(idx, _tensor(dirs), _tensor(capture.images[idx].reshape(len(idx), -1, 3)), depth, mask,
+                   np.asarray(capture.world_from_cam[idx], np.float64))
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def pixels_per_frame(self) -> int:
+        return int(self.rgb.shape[1])
+
+    def __len__(self) -> int:
+        return self.n_frames * self.pixels_per_frame
+
+    def rays(self, rows: torch.Tensor, pixels: torch.Tensor, world_from_cam: torch.Tensor) -> Rays:
+        """Rays of pixels ``pixels`` of rows ``rows`` (both ``[n_rays]`` int64) seen from
+        ``world_from_cam`` ``[F, 4, 4]`` (float32 torch, one pose per row; gradients flow to it)."""
+        d_cam = self.dirs_cam[rows, pixels]
+        pose = world_from_cam[rows]
+        d_world = torch.einsum("nij,nj->ni", pose[:, :3, :3], d_cam)
+        return Rays(pose[:, :3, 3], d_world, d_cam[:, 2].contiguous())
+
+    def given_poses(self) -> torch.Tensor:
+        return _tensor(self.world_from_cam)
+
+    def targets(self, rows: torch.Tensor, pixels: torch.Tensor):
+        """(rgb ``[n, 3]``, depth ``[n]`` or None, mask ``[n]`` or None) of the chosen pixels."""
+        pick = lambda a: None if a is None else a[rows, pixels]  # noqa: E731
+        return self.rgb[rows, pixels], pick(self.depth), pick(self.mask)

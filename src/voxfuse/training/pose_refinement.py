@@ -1,0 +1,112 @@
+"""Per-frame SE(3) corrections of the training cameras, optimised jointly with the field.
+
+Frame ``f`` has a correction ``xi_f = (omega_f, tau_f)`` (rad, scene units) applied about its own
+camera centre, in world axes:
+
+    ``R_f' = Exp(omega_f) R_f``,  ``t_f' = t_f + tau_f``.
+
+**Gauge.** The field and all cameras can move together by one rigid motion without changing any
+image, so that motion is removed from the corrections after every step: to first order, a
+rotation ``w`` of everything about the mean camera centre ``c`` changes frame ``f`` by
+``(w, w x (t_f - c))`` and a translation ``v`` by ``(0, v)``; these six directions are projected
+out of the stacked corrections. The refined cameras therefore stay in the given world frame, and
+held-out cameras (which keep their given poses) still line up with the field.
+
+**IMU.** Where the capture has a gyroscope, ``gyro_rotation_loss`` keeps the relative rotation of
+consecutive training frames ``R_i'^T R_j'`` close to the preintegrated gyroscope's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def so3_exp(omega: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: ``Exp(w) = I + sin(a)/a [w]x + (1 - cos(a))/a^2 [w]x^2``, ``a = |w|`` -> ``[n, 3, 3]``.
+
+    Uses the Taylor series below ``a = 1e-4`` so the gradient at 0 is exact. Example:
+    ``Exp((0, 0, pi/2))`` turns x into y.
+    """
+    a2 = (omega * omega).sum(-1)
+    a = torch.sqrt(a2.clamp_min(1e-24))
+    small = a2 < 1e-8
+    s = torch.where(small, 1 - a2 / 6, torch.sin(a) / a)
+    c = torch.where(small, 0.5 - a2 / 24, (1 - torch.cos(a)) / a2.clamp_min(1e-24))
+    wx, wy, wz = omega.unbind(-1)
+    zero = torch.zeros_like(wx)
+    k = torch.stack([zero, -wz, wy, wz, zero, -wx, -wy, wx, zero], -1).reshape(*omega.shape[:-1], 3, 3)
+    eye = torch.eye(3, dtype=omega.dtype).expand_as(k)
+    return eye + s[..., None, None] * k + c[..., None, None] * (k @ k)
+
+
+def so3_log(rot: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`so3_exp` for angles below pi: ``w = a / (2 sin a) vee(R - R^T)``."""
+    cos = ((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
+    a = torch.acos(cos)
+    vee = torch.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0], rot[..., 1, 0] - rot[..., 0, 1]], -1)
+    scale = torch.where(a < 1e-4, 0.5 + a * a / 12, a / (2 * torch.sin(a)))
+    return scale[..., None] * vee
+
+
+def gauge_basis(centres: np.ndarray) -> np.ndarray:
+    """Orthonormal rows ``[6, F * 6]`` spanning the first-order rigid motions of all cameras (see
+    the module doc); ``centres`` ``[F, 3]`` are the given camera centres."""
+    f = len(centres)
+    rel = centres - centres.mean(0)
+    g = np.zeros((6, f, 6))
+    for k in range(3):
+        e = np.eye(3)[k]
+        g[k, :, :3] = e  # rotation about the centroid: omega = e, tau = e x (t - c)
+        g[k, :, 3:] = np.cross(e[None], rel)
+        g[3 + k, :, 3 + k] = 1.0  # translation
+    q, _ = np.linalg.qr(g.reshape(6, -1).T)
+    return q.T
+
+
+class PoseCorrections:
+    """Learnable ``xi`` ``[F, 6]`` for the training frames, their Adam optimiser and the gauge."""
+
+    def __init__(self, world_from_cam: np.ndarray, lr: float, state: dict | None = None):
+        self.given = torch.from_numpy(np.ascontiguousarray(world_from_cam, np.float32))
+        self.xi = torch.zeros(len(world_from_cam), 6, requires_grad=True)
+        self.optimiser = torch.optim.Adam([self.xi], lr=lr)
+        self.lr = lr
+        basis = gauge_basis(np.asarray(world_from_cam)[:, :3, 3])
+        self._gauge = torch.from_numpy(basis.astype(np.float32))
+        if state is not None:
+            with torch.no_grad():
+                self.xi.copy_(state["xi"])
+            self.optimiser.load_state_dict(state["optimiser"])
+
+    def poses(self) -> torch.Tensor:
+        """Corrected ``world_from_cam`` ``[F, 4, 4]`` (differentiable in ``xi``)."""
+        rot = so3_exp(self.xi[:, :3]) @ self.given[:, :3, :3]
+        top = torch.cat([rot, (self.given[:, :3, 3] + self.xi[:, 3:])[:, :, None]], -1)
+        bottom = self.given[:, 3:, :]
+        return torch.cat([top, bottom], 1)
+
+    def step(self, lr_scale: float) -> None:
+        """Adam step, then remove the gauge component: ``xi -= G^T (G xi)``."""
+        for group in self.optimiser.param_groups:
+            group["lr"] = self.lr * lr_scale
+        self.optimiser.step()
+        self.optimiser.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            flat = self.xi.reshape(-1)
+            flat -= self._gauge.T @ (self._gauge @ flat)
+
+    def refined(self) -> np.ndarray:
+        with torch.no_grad():
+            return self.poses().double().numpy()
+
+    def state(self) -> dict:
+        return {"xi": self.xi.detach().clone(), "optimiser": self.optimiser.state_dict()}
+
+
+def gyro_rotation_loss(poses: torch.Tensor, pairs: torch.Tensor, gyro_rel: torch.Tensor) -> torch.Tensor:
+    """``mean_k |Log(G_k^T R_i^T R_j)|^2`` (rad^2) over consecutive training-frame pairs ``(i, j)``
+    (rows ``pairs`` ``[K, 2]``) with the gyroscope's camera rotation ``G_k = cam_i_from_cam_j``."""
+    r_i, r_j = poses[pairs[:, 0], :3, :3], poses[pairs[:, 1], :3, :3]
+    err = gyro_rel.transpose(1, 2) @ r_i.transpose(1, 2) @ r_j
+    return (so3_log(err) ** 2).sum(-1).mean()
