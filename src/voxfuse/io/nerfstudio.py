@@ -4,7 +4,9 @@ Intrinsics come from ``fl_x``/``fl_y``/``cx``/``cy``/``w``/``h`` (or ``camera_an
 optionally ``camera_angle_y``), at the top level or per frame; OPENCV distortion ``k1 k2 p1 p2``;
 ``transform_matrix`` is camera-to-world in OpenGL axes unless ``"camera_axes": "opencv"``.
 Optional per-frame ``depth_file_path`` (16-bit PNG) scaled by ``depth_unit_scale_factor``
-(metres per unit, default 1e-3 = millimetres) and ``timestamp`` (seconds). Splits come from
+(metres per unit, default 1e-3 = millimetres; raw values listed in the voxfuse key
+``depth_invalid_values``, default ``[0]``, become 0 = invalid, e.g. ``[0, 65535]`` for 7-Scenes
+PNGs) and ``timestamp`` (seconds). Splits come from
 ``train_filenames``/``test_filenames`` if present, else every 8th frame is held out.
 
 voxfuse's IMU extension (written by ``voxfuse simulate``): top-level ``imu_path`` (an EuRoC-style
@@ -59,6 +61,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
     if axes not in ("opengl", "opencv"):
         raise VoxfuseError(f"{meta_path}: camera_axes must be 'opengl' or 'opencv', got '{axes}'")
     depth_scale = float(meta.get("depth_unit_scale_factor", 1e-3))
+    depth_invalid = tuple(int(v) for v in meta.get("depth_invalid_values", [0]))
     images, depths, masks, intr, dist, poses, stamps, names = [], [], [], [], [], [], [], []
     for k, fr in enumerate(frames):
         where = f"{meta_path} frame {k}"
@@ -75,7 +78,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
         images.append(downscale_image(img, downscale))
         if "depth_file_path" in fr:
             dpath = folder / fr["depth_file_path"]
-            depth = read_depth(dpath, depth_scale)
+            depth = read_depth(dpath, depth_scale, depth_invalid)
             if depth.shape != (h, w):
                 raise VoxfuseError(f"{dpath}: depth is {depth.shape[1]}x{depth.shape[0]} but the image is {w}x{h}")
             depths.append(downscale_depth(depth, downscale))
