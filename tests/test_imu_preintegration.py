@@ -6,6 +6,7 @@ import pytest
 from gtsam.symbol_shorthand import B, V, X
 from scipy.spatial.transform import Rotation
 
+from conftest import requires_shared, shared_data
 from voxfuse.errors import VoxfuseError
 from voxfuse.poses import imu as P
 from voxfuse.sensors.imu import integrate_imu
@@ -214,3 +215,22 @@ def test_gravity_direction_and_bias_are_recovered_together(rig):
     # measured: gravity 3e-6 m/s^2, gyro bias 3e-7 rad/s, accelerometer bias 2e-6 m/s^2
     assert np.linalg.norm(g - tilt[:3, :3] @ GRAVITY_WORLD) < 3e-5, g
     assert np.linalg.norm(bias.gyroscope() - bg) < 2e-6 and np.linalg.norm(bias.accelerometer() - ba) < 2e-5, bias
+
+
+@requires_shared("euroc_imu_gt")
+def test_real_euroc_preintegration_against_ground_truth():
+    from voxfuse.io.euroc import read_euroc_cam_groundtruth, read_euroc_imu
+    from voxfuse.poses.imu_check import imu_vs_groundtruth
+    from voxfuse.sensors.imu import EUROC_IMU_FROM_CAM0
+
+    root = shared_data("euroc_imu_gt")
+    imu = read_euroc_imu(root / "EuRoC_IMU" / "MH04.txt")
+    times, world_from_cam = read_euroc_cam_groundtruth(root / "Ground_truth" / "EuRoC_left_cam" / "MH04_GT.txt")
+    n = 600  # 20 s of calibration, 10 s scored
+    r = imu_vs_groundtruth(imu, times[:n], world_from_cam[:n] @ np.linalg.inv(EUROC_IMU_FROM_CAM0), G_Z)
+    # whole MH04 (benchmarks/euroc_imu.py): 50 ms rotation 0.228 deg raw, 0.0011 deg with the bias;
+    # 1 s position 18.9 cm raw, 2.6 cm with the bias
+    rot, pos = r["frame_rotation_deg"], r["window"]
+    assert rot["raw"]["median"] > 0.15 and rot["bias"]["median"] < 0.01, rot
+    assert pos["raw"]["position_cm"]["median"] > 10 and pos["bias"]["position_cm"]["median"] < 6, pos
+    assert r["gravity_tilt_deg"] < 2.0
