@@ -7,12 +7,12 @@ import sys
 
 from ..errors import VoxfuseError
 from . import dataset, demo, eval_geometry, evaluate, export, render, simulate, train, tsdf
-from . import simulate_imu
+from . import eval_trajectory, simulate_imu
 
 COMMANDS = {
     "train": train, "eval": evaluate, "render": render, "demo": demo, "simulate": simulate, "dataset": dataset,
     "export": export, "eval-geometry": eval_geometry, "tsdf": tsdf,
-    "simulate-imu": simulate_imu,
+    "simulate-imu": simulate_imu, "eval-trajectory": eval_trajectory,
 }
 
 
