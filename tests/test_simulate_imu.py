@@ -167,6 +167,23 @@ def test_tum_capture_keeps_its_timestamps_and_depth_units(tmp_path):
     assert cap.imu.gyro is not None and len(cap.imu.timestamps) > 20  # the synthetic IMU replaced the accelerometer
 
 
+def test_nerfstudio_capture_keeps_depth_and_splits(tmp_path, nerfstudio_dir):
+    meta_path = nerfstudio_dir / "transforms.json"
+    meta = json.loads(meta_path.read_text())
+    names = [fr["file_path"] for fr in meta["frames"]]
+    meta.update(train_filenames=names[1:], test_filenames=names[:1])
+    meta_path.write_text(json.dumps(meta))
+    s = simulate_capture_imu(nerfstudio_dir, tmp_path / "out", noise="none", fps=10.0)
+    assert s["format"] == "nerfstudio" and s["gravity_source"].startswith("mean camera +y axis")
+    original, cap = load_capture(nerfstudio_dir), load_capture(tmp_path / "out")
+    np.testing.assert_allclose(cap.world_from_cam, original.world_from_cam, atol=1e-12)
+    np.testing.assert_array_equal(cap.depths, original.depths)
+    np.testing.assert_array_equal(cap.images, original.images)
+    np.testing.assert_array_equal(cap.splits["test"], [0])
+    assert len(cap.splits["train"]) == original.n_frames - 1
+    np.testing.assert_allclose(cap.timestamps, np.arange(original.n_frames) / 10.0)
+
+
 def test_cli_writes_a_capture_that_trains(tmp_path, capsys):
     t, poses = frames_of(handheld(), n=16)
     src = write_posed_7scenes(tmp_path / "seq", poses)
