@@ -1,7 +1,7 @@
 import numpy as np
 
 from voxfuse.conventions import opencv_from_opengl_pose, opengl_from_opencv_pose, z_from_t
-from voxfuse.rendering.rays import camera_dirs, undistort_normalized
+from voxfuse.camera import camera_dirs, undistort_normalized
 
 
 def test_opengl_opencv_round_trip_and_inverse():

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .camera import view_rays
 from .fields.voxel_field import VoxelField
 from .rendering.render import RenderSettings, render_chunked
-from .rendering.rays import camera_dirs
 from .io import load_capture
 from .types import Capture, Rays, RenderOutput
 from .training.checkpoint import load_checkpoint
@@ -55,14 +55,11 @@ class FittedScene:
     def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None):
         """Render one camera: rgb ``[H, W, 3]``, z-depth ``[H, W]`` (of the visible surface,
         ``sum w t / sum w`` converted to z; 0 where opacity < 0.5) and opacity ``[H, W]``."""
-        d_cam = camera_dirs(intrinsics, height, width, distortion).reshape(-1, 3)
-        pose = np.asarray(world_from_cam, np.float64)
-        d_world = torch.from_numpy((d_cam @ pose[:3, :3].T).astype(np.float32))
-        origins = torch.from_numpy(np.broadcast_to(pose[:3, 3], d_cam.shape).astype(np.float32))
-        out = self.render_rays(Rays(origins, d_world, torch.from_numpy(d_cam[:, 2].astype(np.float32))))
+        rays = view_rays(intrinsics, world_from_cam, height, width, distortion)
+        out = self.render_rays(rays)
         opacity = out.opacity.numpy()
         t = out.depth.numpy() / np.maximum(opacity, 1e-6)
-        z = np.where(opacity >= 0.5, t * d_cam[:, 2], 0.0)
+        z = np.where(opacity >= 0.5, t * rays.dir_z_cam.numpy(), 0.0)
         return (
             out.rgb.numpy().reshape(height, width, 3),
             z.reshape(height, width).astype(np.float32),

@@ -13,8 +13,8 @@ import torch
 import trimesh
 from skimage.measure import marching_cubes
 
+from ..camera import transform_points, unproject_depth
 from ..errors import VoxfuseError
-from ..rendering.rays import camera_dirs
 from ..runs import FittedScene
 from ..types import Capture
 
@@ -74,11 +74,9 @@ def rendered_points(scene: FittedScene, capture: Capture, indices, max_points: i
     pts, cols = [], []
     for i in indices:
         rgb, z, _ = scene.render_view(capture.intrinsics[i], capture.world_from_cam[i], capture.height, capture.width)
-        d = camera_dirs(capture.intrinsics[i], capture.height, capture.width)
         valid = z > 0
-        cam = d[valid] / d[valid][:, 2:3] * z[valid][:, None]
-        pose = capture.world_from_cam[i]
-        pts.append(cam @ pose[:3, :3].T + pose[:3, 3])
+        cam = unproject_depth(z, capture.intrinsics[i])[valid]
+        pts.append(transform_points(capture.world_from_cam[i], cam))
         cols.append(rgb[valid])
     pts, cols = np.concatenate(pts), np.concatenate(cols)
     if len(pts) > max_points:

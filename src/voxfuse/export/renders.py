@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..camera import look_at_pose
 from ..conventions import opengl_from_opencv_pose
 from ..fields.bounds import look_at_centre
 from ..io.images import write_depth_png, write_png
@@ -27,19 +28,9 @@ def orbit_poses(world_from_cam: np.ndarray, n: int) -> np.ndarray:
     radius = float(np.mean(np.linalg.norm(radial, axis=1)))
     e1 = radial[0] / np.linalg.norm(radial[0])
     e2 = np.cross(up, e1)
-    poses = []
-    for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
-        pos = centre + height * up + radius * (np.cos(a) * e1 + np.sin(a) * e2)
-        z = centre - pos
-        z /= np.linalg.norm(z)
-        x = np.cross(z, up)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        pose = np.eye(4)
-        pose[:3, :3] = np.stack([x, y, z], 1)
-        pose[:3, 3] = pos
-        poses.append(pose)
-    return np.stack(poses)
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)[:, None]
+    pos = centre + height * up + radius * (np.cos(a) * e1 + np.sin(a) * e2)
+    return look_at_pose(pos, centre, up)
 
 
 def depth_preview(z: np.ndarray) -> np.ndarray:

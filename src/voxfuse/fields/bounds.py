@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..camera import pixel_grid, transform_points, unproject
 from ..errors import VoxfuseError
 from ..types import Capture
 
@@ -13,7 +14,7 @@ def depth_points(capture: Capture, indices, max_points: int = 200_000, seed: int
     rng = np.random.default_rng(seed)
     pts = []
     h, w = capture.height, capture.width
-    v, u = np.mgrid[0:h, 0:w] + 0.5
+    uv = np.stack(pixel_grid(h, w), -1).reshape(-1, 2)
     per_frame = max(1, max_points // max(1, len(indices)))
     for i in indices:
         z = capture.depths[i]
@@ -21,11 +22,8 @@ def depth_points(capture: Capture, indices, max_points: int = 200_000, seed: int
         if valid.size == 0:
             continue
         pick = rng.choice(valid, size=min(per_frame, valid.size), replace=False)
-        fx, fy, cx, cy = capture.intrinsics[i]
-        zz = z.flat[pick]
-        cam = np.stack([(u.flat[pick] - cx) / fx * zz, (v.flat[pick] - cy) / fy * zz, zz], -1)
-        pose = capture.world_from_cam[i]
-        pts.append(cam @ pose[:3, :3].T + pose[:3, 3])
+        cam = unproject(uv[pick], z.flat[pick], capture.intrinsics[i])
+        pts.append(transform_points(capture.world_from_cam[i], cam))
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..camera import invert_pose, project, transform_points, unproject
 from ..sensors.imu import integrate_imu
 from ..types import Capture
 from .trajectory import Attached, Trajectory, imu_readings, velocity
@@ -31,20 +32,16 @@ def depth_reprojection_error(capture: Capture, a: int, b: int, same_surface_m: f
     against ``b``'s depth interpolated bilinearly at the projected point, for points whose four
     neighbouring depths in ``b`` are valid and on one surface (within ``same_surface_m``) and that are
     not occluded in ``b`` (disagreement under 5 cm)."""
-    fx, fy, cx, cy = capture.intrinsics[a]
     v, u = np.nonzero(capture.depths[a] > 0)
     z = capture.depths[a][v, u].astype(np.float64)
-    cam_a = np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1)
-    world = cam_a @ capture.world_from_cam[a][:3, :3].T + capture.world_from_cam[a][:3, 3]
-    b_from_world = np.linalg.inv(capture.world_from_cam[b])
-    cam_b = world @ b_from_world[:3, :3].T + b_from_world[:3, 3]
-    fx, fy, cx, cy = capture.intrinsics[b]
-    ub = fx * cam_b[:, 0] / cam_b[:, 2] + cx - 0.5
-    vb = fy * cam_b[:, 1] / cam_b[:, 2] + cy - 0.5
+    cam_a = unproject(np.stack([u + 0.5, v + 0.5], -1), z, capture.intrinsics[a])
+    world = transform_points(capture.world_from_cam[a], cam_a)
+    uv, z_b = project(transform_points(invert_pose(capture.world_from_cam[b]), world), capture.intrinsics[b])
+    ub, vb = uv[:, 0] - 0.5, uv[:, 1] - 0.5  # continuous array indices: pixel (i, j) has its centre at (j, i)
     i0, j0 = np.floor(vb).astype(int), np.floor(ub).astype(int)
     h, w = capture.depths[b].shape
-    inside = (cam_b[:, 2] > 0) & (i0 >= 0) & (j0 >= 0) & (i0 < h - 1) & (j0 < w - 1)
-    i0, j0, zb = i0[inside], j0[inside], cam_b[inside, 2]
+    inside = (z_b > 0) & (i0 >= 0) & (j0 >= 0) & (i0 < h - 1) & (j0 < w - 1)
+    i0, j0, zb = i0[inside], j0[inside], z_b[inside]
     fu, fv = (ub - np.floor(ub))[inside], (vb - np.floor(vb))[inside]
     d = capture.depths[b]
     c = np.stack([d[i0, j0], d[i0, j0 + 1], d[i0 + 1, j0], d[i0 + 1, j0 + 1]], -1).astype(np.float64)

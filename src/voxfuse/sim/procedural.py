@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..camera import look_at_pose, world_rays
 from ..conventions import opengl_from_opencv_pose
 from ..io.common import holdout_splits
 from ..io.images import write_depth_png, write_png
-from ..rendering.rays import camera_dirs
 from ..types import Capture
 
 SKY = np.array([0.75, 0.85, 1.0])
@@ -93,19 +93,9 @@ def cast(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def orbit_cameras(n: int, radius: float = 2.6, height: float = 1.5, target=(0.0, 0.0, 0.25)) -> np.ndarray:
     """``n`` OpenCV world_from_cam poses on a circle, looking at ``target``, world +z up."""
     target = np.asarray(target, np.float64)
-    poses = []
-    for k in range(n):
-        a = 2 * np.pi * k / n
-        pos = np.array([radius * np.cos(a), radius * np.sin(a), height + 0.3 * np.sin(3 * a)])
-        z = (target - pos) / np.linalg.norm(target - pos)
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        pose = np.eye(4)
-        pose[:3, :3] = np.stack([x, y, z], 1)
-        pose[:3, 3] = pos
-        poses.append(pose)
-    return np.stack(poses)
+    a = 2 * np.pi * np.arange(n) / n
+    pos = np.stack([radius * np.cos(a), radius * np.sin(a), height + 0.3 * np.sin(3 * a)], -1)
+    return look_at_pose(pos, target, np.array([0.0, 0.0, 1.0]))
 
 
 def render_capture(n_views: int = 24, size: int = 48, fov_deg: float = 50.0) -> Capture:
@@ -114,12 +104,11 @@ def render_capture(n_views: int = 24, size: int = 48, fov_deg: float = 50.0) -> 
     intr = np.array([f, f, size / 2, size / 2])
     poses = orbit_cameras(n_views)
     images, depths = [], []
-    d_cam = camera_dirs(intr, size, size).reshape(-1, 3)
     for pose in poses:
-        d = d_cam @ pose[:3, :3].T
-        col, t = cast(np.broadcast_to(pose[:3, 3], d.shape).copy(), d)
+        origins, dirs, dir_z_cam = world_rays(intr, pose, size, size)
+        col, t = cast(origins, dirs)
         images.append(col.reshape(size, size, 3))
-        depths.append(np.where(np.isfinite(t), t * d_cam[:, 2], 0.0).reshape(size, size))
+        depths.append(np.where(np.isfinite(t), t * dir_z_cam, 0.0).reshape(size, size))
     return Capture(
         images=np.stack(images).astype(np.float32),
         intrinsics=np.tile(intr, (n_views, 1)),
