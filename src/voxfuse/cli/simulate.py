@@ -27,6 +27,12 @@ def add_sim_options(p) -> None:
     p.add_argument("--occluders", type=int, default=d.occluders, metavar="K", help="random boxes between camera and object")
     p.add_argument("--distractor", action="store_true", help="add a sphere moving around the object")
     p.add_argument("--background", type=float, nargs=3, default=d.background, metavar=("R", "G", "B"))
+    p.add_argument("--fast-rotation", type=float, default=d.fast_rotation_deg_s, metavar="DEG_PER_S",
+                   help="add fast camera swings (pan and tilt, on and off every 4 s) whose pan rate peaks at this "
+                   "rate; the IMU follows them exactly (orbit and handheld only; 0 = off)")
+    p.add_argument("--depth-dropout", type=float, default=d.depth_dropout, metavar="FRACTION",
+                   help="this fraction of the frames (never the first) keeps depth only in one patch of 5%% of the "
+                   "image, like a sensor losing its depth; the frames are listed in sim_settings.json")
     p.add_argument("--up", choices=["y", "z"], default="y", help="the mesh's up axis (ModelNet: z)")
     p.add_argument("--seed", type=int, default=d.seed)
 
@@ -36,7 +42,8 @@ def sim_config(args) -> SimConfig:
         SimConfig(), views=args.views, width=args.size, height=args.size, fov_deg=args.fov, trajectory=args.trajectory,
         distance=args.distance, fps=args.fps, imu_rate=args.imu_rate, depth_noise=args.depth_noise,
         imu_noise=args.imu_noise, lighting=args.lighting, occluders=args.occluders, distractor=args.distractor,
-        background=tuple(args.background), seed=args.seed,
+        background=tuple(args.background), fast_rotation_deg_s=args.fast_rotation, depth_dropout=args.depth_dropout,
+        seed=args.seed,
     )
 
 
@@ -58,7 +65,12 @@ def add_parser(sub, name: str) -> None:
 def run(args) -> int:
     mesh = load_mesh(args.mesh, up=args.up)
     cfg = sim_config(args)
-    path = write_capture(args.out, simulate(mesh, cfg), mesh)
+    sim = simulate(mesh, cfg)
+    path = write_capture(args.out, sim, mesh)
+    extras = sim.extras
+    fast = f", rotation up to {extras['rotation_rate_max_deg_s']:.0f} deg/s" if "rotation_rate_max_deg_s" in extras else ""
+    dropout = f", depth dropped on {len(extras['depth_dropout_frames'])} frames" if extras["depth_dropout_frames"] else ""
     print(f"wrote {cfg.views} frames {cfg.width}x{cfg.height} of {args.mesh.name} ({len(mesh.faces)} faces, "
-          f"{cfg.trajectory}, depth noise {cfg.depth_noise}, IMU {'none' if cfg.trajectory == 'sphere' else cfg.imu_noise}) -> {path}")
+          f"{cfg.trajectory}, depth noise {cfg.depth_noise}, IMU {'none' if cfg.trajectory == 'sphere' else cfg.imu_noise}"
+          f"{fast}{dropout}) -> {path}")
     return 0

@@ -3,17 +3,23 @@ along a smooth camera trajectory, with an IMU rigidly attached to the camera.
 
 World frame: the normalised mesh frame, +y up, gravity ``(0, -9.81, 0)`` m/s^2, units treated as
 metres (a normalised object has a 1 m bounding-box diagonal). Cameras use OpenCV axes.
+
+The fast variant (issue 7) adds fast camera swings (``fast_rotation_deg_s``; the IMU is the exact
+derivative of the same path) and depth dropouts (``depth_dropout``: that fraction of the frames keeps
+depth in one small patch only); ``sim_settings.json`` lists the dropped frames and the measured
+rotation rates.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
 from ..camera import look_at_pose, world_rays
+from ..errors import VoxfuseError
 from ..io.common import holdout_splits
 from ..sensors.depth_noise import kinect_depth
 from ..sensors.imu_noise import IMU_PRESETS, add_imu_noise
@@ -56,6 +62,8 @@ class SimConfig:
     distractor: bool = False  # a sphere moving around the object
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     seed: int = 0
+    fast_rotation_deg_s: float = 0.0  # > 0: fast camera swings (Trajectory.swing); orbit and handheld only
+    depth_dropout: float = 0.0  # fraction of frames whose depth is mostly invalid (drop_depth); never frame 0
 
 
 @dataclass
@@ -66,9 +74,47 @@ class SimOutput:
     imu_world_from_body: np.ndarray | None  # [n_imu, 4, 4] ground-truth world_from_imu
     imu_truth: tuple[np.ndarray, np.ndarray] | None  # noise-free (gyro, accel)
     config: SimConfig
+    #: measured facts saved with the settings: which frames lost their depth, the rotation rates
+    extras: dict = field(default_factory=dict)
+    #: the IMU's exact path (world_from_imu at any time, for velocities and the like); None for sphere views
+    imu_path: Attached | None = None
 
     def settings(self) -> dict:
-        return asdict(self.config)
+        return {**asdict(self.config), **self.extras}
+
+
+#: Fraction of the pixels a dropout frame keeps: one rectangle, so what is left is a small patch
+#: (often a nearly flat piece of surface), like a sensor that loses most of its depth.
+DROPOUT_KEEP_FRACTION = 0.05
+
+
+def depth_dropout_frames(n_views: int, fraction: float, seed: int) -> np.ndarray:
+    """Sorted indices of ``round(fraction * n_views)`` frames (never frame 0, where a tracker
+    starts) drawn from the seed's own stream. Example: 30 views at 1/3 give 10 frames."""
+    count = min(int(round(fraction * n_views)), n_views - 1)
+    rng = np.random.default_rng([seed, 2])
+    return np.sort(rng.choice(np.arange(1, n_views), size=count, replace=False))
+
+
+def drop_depth(depth: np.ndarray, rng: np.random.Generator, keep: float = DROPOUT_KEEP_FRACTION) -> np.ndarray:
+    """``depth`` with every pixel set to 0 (invalid) except one random rectangle of ``keep`` of the
+    image (sides ``sqrt(keep)`` of the height and width). Example: 128x128 at 5 % keeps a 29x29 patch."""
+    h, w = depth.shape
+    ph, pw = max(1, int(round(np.sqrt(keep) * h))), max(1, int(round(np.sqrt(keep) * w)))
+    y, x = int(rng.integers(0, h - ph + 1)), int(rng.integers(0, w - pw + 1))
+    out = np.zeros_like(depth)
+    out[y:y + ph, x:x + pw] = depth[y:y + ph, x:x + pw]
+    return out
+
+
+def check_config(cfg: SimConfig) -> None:
+    """Raise :class:`VoxfuseError` for settings the simulator cannot honour."""
+    if cfg.fast_rotation_deg_s < 0:
+        raise VoxfuseError(f"fast rotation must be >= 0 deg/s, got {cfg.fast_rotation_deg_s}")
+    if cfg.fast_rotation_deg_s > 0 and cfg.trajectory == "sphere":
+        raise VoxfuseError("fast rotation needs a continuous path (--trajectory orbit or handheld), not sphere views")
+    if not 0.0 <= cfg.depth_dropout < 1.0:
+        raise VoxfuseError(f"depth dropout must be a fraction in [0, 1), got {cfg.depth_dropout}")
 
 
 def _sphere_poses(n: int, radius: float, rng: np.random.Generator) -> np.ndarray:
@@ -99,6 +145,7 @@ def _distractor(t: float, duration: float) -> ColoredMesh:
 
 def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
     """Render a capture of ``mesh`` (already normalised) as described by ``cfg``."""
+    check_config(cfg)
     rng = np.random.default_rng(cfg.seed)
     radius = cfg.distance * float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
     duration = cfg.views / cfg.fps
@@ -107,13 +154,16 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
     if cfg.trajectory == "sphere":
         world_from_cam = _sphere_poses(cfg.views, radius, rng)
     else:
-        traj = Trajectory(cfg.trajectory, duration, np.zeros(3), radius * 0.94, radius * 0.34, UP, cfg.seed)
+        traj = Trajectory(cfg.trajectory, duration, np.zeros(3), radius * 0.94, radius * 0.34, UP, cfg.seed,
+                          cfg.fast_rotation_deg_s)
         world_from_cam = traj.world_from_body(times)
     f = 0.5 * cfg.width / np.tan(np.radians(cfg.fov_deg) / 2)
     intr = np.array([f, f, cfg.width / 2, cfg.height / 2])
     static = MeshScene([mesh] + _occluders(cfg.occluders, radius, rng))
     background = np.asarray(cfg.background, np.float64)
     images, depths, masks, normals = [], [], [], []
+    dropped = depth_dropout_frames(cfg.views, cfg.depth_dropout, cfg.seed)
+    dropout_rng = np.random.default_rng([cfg.seed, 3])
     for k, pose in enumerate(world_from_cam):
         origins, dirs, dir_z_cam = world_rays(intr, pose, cfg.height, cfg.width)
         hits = static.cast(origins, dirs)
@@ -132,6 +182,8 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
         if cfg.depth_noise == "kinect":
             cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)).reshape(z.shape)
             z = kinect_depth(z, cos_inc, f, rng)
+        if k in dropped:
+            z = drop_depth(z, dropout_rng)
         images.append(rgb.reshape(cfg.height, cfg.width, 3))
         depths.append(z)
         masks.append((hits.mesh_id == 0).reshape(z.shape))
@@ -161,4 +213,10 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
         imu_from_cam=imu_from_cam if imu is not None else None,
         gravity_world=GRAVITY_WORLD if imu is not None else None,
     )
-    return SimOutput(capture.validate(), np.stack(masks), np.stack(normals).astype(np.float32), imu_pose, truth, cfg)
+    extras = {"depth_dropout_frames": dropped.tolist(), "depth_dropout_keep_fraction": DROPOUT_KEEP_FRACTION}
+    if truth is not None:
+        rate = np.degrees(np.linalg.norm(truth[0], axis=1))
+        extras.update(rotation_rate_max_deg_s=round(float(rate.max()), 2),
+                      rotation_time_above_90_deg_s=round(float(np.mean(rate > 90.0)), 4))
+    return SimOutput(capture.validate(), np.stack(masks), np.stack(normals).astype(np.float32), imu_pose, truth, cfg,
+                     extras, body if traj is not None else None)

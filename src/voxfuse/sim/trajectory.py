@@ -20,6 +20,9 @@ from scipy.spatial.transform import Rotation
 from ..camera import look_at
 
 DIFF_STEP_S = 1e-4
+#: Fast swings (``Trajectory.fast_rotation_deg_s``): pan amplitude (20 deg) and on/off period.
+SWING_AMPLITUDE_RAD = np.radians(20.0)
+SWING_PERIOD_S = 4.0
 
 
 @dataclass
@@ -28,6 +31,8 @@ class Trajectory:
     wave) or ``handheld`` (the orbit plus smooth random position and rotation wobble).
 
     ``up`` is the world up axis (opposite to gravity). Positions are in metres, time in seconds.
+    ``fast_rotation_deg_s`` > 0 adds fast swings of the camera (see :meth:`swing`) whose rotation
+    rate peaks near that value; 0 leaves the path as it was.
     """
 
     kind: str
@@ -37,6 +42,7 @@ class Trajectory:
     height: float
     up: np.ndarray
     seed: int = 0
+    fast_rotation_deg_s: float = 0.0
 
     def __post_init__(self):
         rng = np.random.default_rng(self.seed)
@@ -55,6 +61,8 @@ class Trajectory:
         self._rot_freq = rng.uniform(0.1, 0.6, (n_terms, 3))
         self._rot_phase = rng.uniform(0, 2 * np.pi, (n_terms, 3))
         self._start_angle = rng.uniform(0, 2 * np.pi)
+        swing_rng = np.random.default_rng([self.seed, 1])  # its own stream: the paths above stay as they were
+        self._swing_phase = swing_rng.uniform(0, 2 * np.pi, 3)
 
     def _wave(self, t, amp, freq, phase):
         return np.einsum("kd,nkd->nd", amp, np.sin(2 * np.pi * freq[None] * t[:, None, None] + phase[None]))
@@ -72,7 +80,28 @@ class Trajectory:
         t = np.atleast_1d(np.asarray(t, np.float64))
         base = look_at(self.position(t), self.target[None], self.up[None])
         wobble = Rotation.from_rotvec(self._wave(t, self._rot_amp, self._rot_freq, self._rot_phase)).as_matrix()
+        if self.fast_rotation_deg_s > 0:
+            wobble = wobble @ Rotation.from_rotvec(self.swing(t)).as_matrix()
         return base @ wobble
+
+    def swing(self, t) -> np.ndarray:
+        """Body-frame rotation vectors ``[n, 3]`` (rad) of the fast swings, applied after the wobble.
+
+        ``s(t) = e(t) (A sin(2 pi f t + a) e_y + A/2 sin(1.6 pi f t + b) e_x)``, a pan of amplitude
+        ``A = SWING_AMPLITUDE_RAD`` about the camera's y axis and a tilt of half that about x, with
+        ``f = Omega / (2 pi A)`` so that the pan rate peaks at ``Omega = fast_rotation_deg_s``;
+        ``e(t) = sin^2(pi t / SWING_PERIOD_S + c)`` turns the swings on and off, so the path alternates
+        between fast and slow parts (smooth everywhere); ``a, b, c`` are random phases from the seed.
+        The path's own turning adds to it: with ``Omega`` = 120 deg/s (``f`` = 0.95 Hz) a 10 s
+        handheld path turns at up to 152 deg/s and faster than 90 deg/s for 18 % of the time (seed 0).
+        """
+        t = np.atleast_1d(np.asarray(t, np.float64))
+        A = SWING_AMPLITUDE_RAD
+        f = np.radians(self.fast_rotation_deg_s) / (2 * np.pi * A)
+        envelope = np.sin(np.pi * t / SWING_PERIOD_S + self._swing_phase[2]) ** 2
+        pan = A * np.sin(2 * np.pi * f * t + self._swing_phase[0])
+        tilt = 0.5 * A * np.sin(1.6 * np.pi * f * t + self._swing_phase[1])
+        return envelope[:, None] * np.stack([tilt, pan, np.zeros_like(t)], axis=1)
 
     def world_from_body(self, t) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, np.float64))
