@@ -76,11 +76,18 @@ def test_depth_dropout_frames_and_patch():
     frames = depth_dropout_frames(30, 1 / 3, seed=5)
     assert len(frames) == 10 and 0 not in frames and len(set(frames.tolist())) == 10
     assert np.array_equal(frames, depth_dropout_frames(30, 1 / 3, seed=5))
-    depth = np.full((128, 128), 1.5, np.float32)
-    kept = drop_depth(depth, np.random.default_rng(0))
-    assert np.count_nonzero(kept) == 29 * 29  # 5 % of the image as one patch
-    ys, xs = np.nonzero(kept)
-    assert np.ptp(ys) == 28 and np.ptp(xs) == 28 and np.all(kept[kept > 0] == 1.5)
+    depth = np.zeros((128, 128), np.float32)
+    depth[40:100, 30:90] = np.linspace(1.0, 2.0, 3600).reshape(60, 60)  # an object in front of nothing
+    for seed in range(5):
+        kept = drop_depth(depth, np.random.default_rng(seed))
+        ys, xs = np.nonzero(kept)
+        # sqrt(0.05 * 3600) = 13.4: at most a 13x13 patch of the object's 3600 pixels
+        assert 0 < len(ys) <= 13 * 13 and np.ptp(ys) <= 12 and np.ptp(xs) <= 12
+        assert np.array_equal(kept[ys, xs], depth[ys, xs])
+    full = drop_depth(np.ones((128, 128), np.float32), np.random.default_rng(0))
+    ys, xs = np.nonzero(full)
+    assert len(ys) == (np.ptp(ys) + 1) * (np.ptp(xs) + 1) and len(ys) == 28 * 28  # a rectangle, 4.8 %
+    assert not drop_depth(np.zeros((8, 8), np.float32), np.random.default_rng(0)).any()
 
 
 def test_simulate_cli_records_dropouts_and_keeps_other_frames(toy_mesh_path, tmp_path):
@@ -101,7 +108,7 @@ def test_simulate_cli_records_dropouts_and_keeps_other_frames(toy_mesh_path, tmp
     for k in range(12):
         if k in dropped:  # a patch of the plain depth, zero elsewhere
             valid = drop.depths[k] > 0
-            assert valid.mean() <= DROPOUT_KEEP_FRACTION + 0.01
+            assert valid.sum() <= DROPOUT_KEEP_FRACTION * (plain.depths[k] > 0).sum() + 1
             assert np.array_equal(drop.depths[k][valid], plain.depths[k][valid])
         else:
             assert np.array_equal(drop.depths[k], plain.depths[k])

@@ -31,8 +31,8 @@ def add_sim_options(p) -> None:
                    help="add fast camera swings (pan and tilt, on and off every 4 s) whose pan rate peaks at this "
                    "rate; the IMU follows them exactly (orbit and handheld only; 0 = off)")
     p.add_argument("--depth-dropout", type=float, default=d.depth_dropout, metavar="FRACTION",
-                   help="this fraction of the frames (never the first) keeps depth only in one patch of 5%% of the "
-                   "image, like a sensor losing its depth; the frames are listed in sim_settings.json")
+                   help="this fraction of the frames (never the first) keeps depth only in one small patch (at most "
+                   "5%% of its valid pixels), like a sensor losing its depth; the frames are listed in sim_settings.json")
     p.add_argument("--up", choices=["y", "z"], default="y", help="the mesh's up axis (ModelNet: z)")
     p.add_argument("--seed", type=int, default=d.seed)
 

@@ -83,8 +83,8 @@ class SimOutput:
         return {**asdict(self.config), **self.extras}
 
 
-#: Fraction of the pixels a dropout frame keeps: one rectangle, so what is left is a small patch
-#: (often a nearly flat piece of surface), like a sensor that loses most of its depth.
+#: Fraction of its valid depth pixels a dropout frame keeps, as one square patch: a small, often
+#: nearly flat piece of surface, like a sensor that loses most of its depth.
 DROPOUT_KEEP_FRACTION = 0.05
 
 
@@ -97,13 +97,21 @@ def depth_dropout_frames(n_views: int, fraction: float, seed: int) -> np.ndarray
 
 
 def drop_depth(depth: np.ndarray, rng: np.random.Generator, keep: float = DROPOUT_KEEP_FRACTION) -> np.ndarray:
-    """``depth`` with every pixel set to 0 (invalid) except one random rectangle of ``keep`` of the
-    image (sides ``sqrt(keep)`` of the height and width). Example: 128x128 at 5 % keeps a 29x29 patch."""
+    """``depth`` with every pixel set to 0 (invalid) outside one square patch centred on a random
+    valid pixel, of side ``floor(sqrt(keep * n_valid))`` pixels (at least 1; clipped at the border),
+    so at most ``keep`` of the valid pixels remain: a few measurements of a small piece of surface.
+    Example: a 128x128 map valid everywhere keeps a 28x28 patch (4.8 %); a small object covering
+    1600 pixels keeps at most an 8x8 patch of it."""
     h, w = depth.shape
-    ph, pw = max(1, int(round(np.sqrt(keep) * h))), max(1, int(round(np.sqrt(keep) * w)))
-    y, x = int(rng.integers(0, h - ph + 1)), int(rng.integers(0, w - pw + 1))
+    valid = np.flatnonzero(depth > 0)
+    if len(valid) == 0:
+        return depth.copy()
+    side = max(1, int(np.sqrt(keep * len(valid))))
+    cy, cx = divmod(int(rng.choice(valid)), w)
+    y0, x0 = cy - side // 2, cx - side // 2
+    ys, xs = slice(max(0, y0), max(0, y0 + side)), slice(max(0, x0), max(0, x0 + side))
     out = np.zeros_like(depth)
-    out[y:y + ph, x:x + pw] = depth[y:y + ph, x:x + pw]
+    out[ys, xs] = depth[ys, xs]
     return out
 
 
