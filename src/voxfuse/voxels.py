@@ -24,12 +24,15 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, scale: flo
     """Solid occupancy ``[n, n, n]`` of a mesh on the cube from ``lo`` with side ``scale`` (binvox
     convention: voxel ``(i, j, k)`` has centre ``lo + (index + 0.5) / n * scale``). Surface voxels come
     from a lattice of points on every triangle no more than half a voxel apart (so the shell has no
-    gaps), the interior from hole filling (a shell only where the mesh is not closed). Parts outside
-    the cube are ignored."""
+    gaps), the interior from hole filling (a shell only where the mesh is not closed). The cube is
+    closed, up to rounding (1e-9 of its side): points on its faces (the mesh's own bounding box, when
+    the cube is fitted to it) fall in the first or last voxel, so a flat face there does not open the
+    shell. Parts outside the cube are ignored."""
     voxel = scale / n
-    pts = surface_lattice(np.asarray(vertices)[np.asarray(faces)], 0.5 * voxel)
-    idx = np.floor((pts - lo) / voxel).astype(np.int64)
-    idx = idx[np.all((idx >= 0) & (idx < n), axis=1)]
+    pts = surface_lattice(np.asarray(vertices)[np.asarray(faces)], 0.5 * voxel) - lo
+    tol = 1e-9 * scale
+    pts = pts[np.all((pts >= -tol) & (pts <= scale + tol), axis=1)]
+    idx = np.clip(np.floor(pts / voxel).astype(np.int64), 0, n - 1)
     grid = np.zeros((n, n, n), bool)
     grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     return ndimage.binary_fill_holes(grid)
