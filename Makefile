@@ -11,6 +11,9 @@ $(STAMP): pyproject.toml
 	@# Open3D (TSDF baseline) needs libusb-1.0 from the system.
 	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; } || \
 		{ echo "error: Open3D needs the system package libusb-1.0-0 (apt-get install libusb-1.0-0)"; exit 1; }
+	@# The viewer's browser test drives Debian's Chromium through Playwright (no browser download).
+	@test -x /usr/bin/chromium || { apt-get update -qq && apt-get install -y -qq chromium; } || \
+		{ echo "error: the viewer test needs the system package chromium (apt-get install chromium)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)

@@ -1,0 +1,70 @@
+"""``voxfuse view RUN [--port P] [--host H]``: a live web viewer of a fitted run (viser)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from ..errors import VoxfuseError
+from ..runs import capture_of_run, load_run
+from ..viewer.network import LOCAL_HOST
+
+
+def add_parser(sub, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="open a run in a web viewer (browser)",
+        description="Serve a web viewer of RUN: the field rendered from the browser's camera (RGB, depth, "
+        "opacity or normals; low resolution while the camera moves, full quality when it stops), the "
+        "capture's camera frusta and trajectory, and the training curves. Listens on 127.0.0.1 (this "
+        "machine only) unless --host says otherwise; runs until Ctrl-C.",
+    )
+    p.add_argument("run_dir", type=Path, metavar="RUN", help="run folder (with checkpoint.pt)")
+    p.add_argument("--port", type=int, default=8080, metavar="P", help="TCP port (default 8080; 0 = any free port)")
+    p.add_argument("--host", metavar="H",
+                   help=f"address to listen on (default {LOCAL_HOST}); e.g. 0.0.0.0 serves every interface, "
+                   "so anyone who can reach this machine can see the viewer")
+    p.add_argument("--full-size", type=int, default=400, metavar="PX",
+                   help="long side in pixels of the full-quality frame rendered when the camera stops (default 400)")
+    p.add_argument("--moving-size", type=int, metavar="PX",
+                   help="long side in pixels of the frames rendered while the camera moves (default: adapted so "
+                   "that a frame takes about 0.1 s)")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from ..viewer import Viewer  # viser loads only for this command
+
+    if not 0 <= args.port <= 65535:
+        raise VoxfuseError(f"--port {args.port}: not a TCP port (0-65535)")
+    for flag, value in (("--full-size", args.full_size), ("--moving-size", args.moving_size)):
+        if value is not None and not 16 <= value <= 4096:
+            raise VoxfuseError(f"{flag} {value}: expected 16 to 4096 pixels")
+    scene, cfg, state = load_run(args.run_dir)
+    viewer = Viewer(scene, host=args.host or LOCAL_HOST, port=args.port, allow_remote=args.host is not None,
+                    full_size=args.full_size, moving_size=args.moving_size)
+    try:
+        viewer.add_history(_history(args.run_dir, state))
+        print(f"viewer of {args.run_dir} at {viewer.url} (Ctrl-C to stop)", flush=True)
+        try:
+            capture = capture_of_run(cfg)
+            viewer.set_cameras(capture.intrinsics, capture.world_from_cam, capture.height, capture.width)
+        except (VoxfuseError, OSError) as exc:  # the view still works without the capture's cameras
+            print(f"warning: cameras not shown: {exc}", file=sys.stderr)
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("viewer stopped", flush=True)
+        return 0
+    finally:
+        viewer.close()
+
+
+def _history(run_dir: Path, state: dict) -> list:
+    """Training curve points: the checkpoint's (up to date while training runs), else history.json."""
+    if state.get("history"):
+        return state["history"]
+    path = Path(run_dir) / "history.json"
+    return json.loads(path.read_text()) if path.is_file() else []

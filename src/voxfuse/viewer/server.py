@@ -1,0 +1,414 @@
+"""The live viewer: a viser server that renders a :class:`~voxfuse.runs.FittedScene` from each
+browser's camera, on a background thread.
+
+For every connected browser the render thread keeps the camera it last reported. While the camera
+moves it renders small frames (:class:`MovingResolution` picks the size for about 0.1 s a frame);
+once the camera has been still for ``still_s`` it renders the full-quality frame (long side
+``full_size``), in bands of rows so that a new camera movement interrupts it. Frames go to the
+browser as the scene's background image (JPEG). Nothing here blocks viser's event loop: camera
+and GUI callbacks only record state and wake the render thread.
+
+Used by ``voxfuse view`` and, while fitting, by the training loop::
+
+    viewer = Viewer(scene)                   # 127.0.0.1:8080
+    viewer.set_cameras(K, world_from_cam, H, W)
+    ...                                      # in the loop, every second or so:
+    viewer.update_scene(state.scene)         # thread-safe; keeps a consistent snapshot
+    viewer.add_history(state.history)        # appends points newer than those shown
+    viewer.close()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+
+import numpy as np
+import viser
+
+from ..errors import VoxfuseError
+from ..runs import FittedScene
+from .cameras import opencv_camera, up_direction, vertical_fov, viser_pose
+from .network import LOCAL_HOST, check_host, check_port_free
+from .resolution import MovingResolution
+from .shading import MODES, depth_range, shade
+
+#: Rays per band of a full-quality frame: between bands the render checks whether the camera moved.
+BAND_RAYS = 16384
+MAX_FRUSTA = 300
+
+
+@dataclasses.dataclass
+class FrameRecord:
+    """One frame sent to a browser (for tests, benchmarks and the status line)."""
+
+    sent_at: float  # time.perf_counter() when handed to viser
+    height: int
+    width: int
+    full: bool
+    render_s: float
+    mode: str
+    intrinsics: np.ndarray  # [fx, fy, cx, cy] of the rendered image
+    world_from_cam: np.ndarray  # OpenCV camera the browser reported
+
+
+@dataclasses.dataclass
+class _View:
+    """What the render thread knows about one browser."""
+
+    client: viser.ClientHandle
+    camera: tuple | None = None  # (position, wxyz, fov, aspect)
+    moved_at: float = 0.0
+    version: int = 0  # bumped by camera, scene, mode and size changes
+    rendered_version: int = -1
+    rendered_full: bool = False
+
+
+@dataclasses.dataclass
+class _Job:
+    view: _View
+    version: int
+    camera: tuple
+    full: bool
+    started: float
+
+
+class Viewer:
+    """A web viewer of a fitted scene; see the module docstring.
+
+    ``host`` must be a loopback address unless ``allow_remote`` (the CLI sets it when ``--host``
+    is given). ``port=0`` takes any free port (see :attr:`port`). ``moving_size`` fixes the long
+    side of frames rendered while the camera moves; by default it adapts to ``target_frame_s``.
+    """
+
+    def __init__(self, scene: FittedScene, *, host: str = LOCAL_HOST, port: int = 8080, allow_remote: bool = False,
+                 full_size: int = 400, moving_size: int | None = None, target_frame_s: float = 0.1,
+                 still_s: float = 0.15, label: str = "voxfuse"):
+        check_host(host, allow_remote)
+        check_port_free(host, port)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner
+            self._server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+        if port and self._server.get_port() != port:  # taken between the check and the bind
+            self._server.stop()
+            raise VoxfuseError(f"port {port} on {host} is already in use (choose another with --port)")
+        self._server.request_share_url = _no_share_url  # serve nothing but the viewer: no public tunnel
+        self.host = host
+        self.port = self._server.get_port()
+        self.full_size = int(full_size)
+        self.still_s = float(still_s)
+        self.resolution = MovingResolution(target_frame_s, max_side=self.full_size, fixed=moving_size)
+        self.frames: deque[FrameRecord] = deque(maxlen=10000)
+        self.last_image: np.ndarray | None = None
+        self._scene = dataclasses.replace(scene)
+        self._mode = "rgb"
+        self._show_render = True
+        self._views: dict[int, _View] = {}
+        self._history: list[dict] = []
+        self._cond = threading.Condition()
+        self._closed = False
+        self._status_at = 0.0
+        self._camera_handles: list = []
+        self._build_gui()
+        self._place_initial_camera(None, None, None)
+        self._server.on_client_connect(self._on_connect)
+        self._server.on_client_disconnect(self._on_disconnect)
+        self._thread = threading.Thread(target=self._render_loop, name="voxfuse-viewer", daemon=True)
+        self._thread.start()
+
+    # public API ------------------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}"
+
+    def update_scene(self, scene: FittedScene) -> None:
+        """Show ``scene`` from now on. Thread-safe. Keeps a shallow copy, so the field, occupancy and
+        background stay a consistent set even when the caller later replaces them (grid growth);
+        values its optimiser changes in place show up in later frames, which is harmless."""
+        snapshot = dataclasses.replace(scene)
+        with self._cond:
+            self._scene = snapshot
+            self._invalidate()
+
+    def add_history(self, points: list[dict]) -> None:
+        """Append training-curve points (``{"it", "seconds", "loss", "psnr"}`` dicts, as in
+        ``RUN/history.json``); points not newer (by ``it``) than those already shown are ignored,
+        so passing the whole history every time is fine."""
+        with self._cond:
+            last = self._history[-1]["it"] if self._history else -1
+            new = [p for p in points if p["it"] > last]
+            if not new:
+                return
+            self._history.extend(new)
+            sec = np.array([p["seconds"] for p in self._history], np.float64)
+            psnr = np.array([p["psnr"] for p in self._history], np.float64)
+            loss = np.array([p["loss"] for p in self._history], np.float64)
+        self._psnr_plot.data = (sec, psnr)
+        self._loss_plot.data = (sec, loss)
+        self._psnr_plot.visible = self._loss_plot.visible = True
+        self._curves_note.visible = False
+
+    def set_cameras(self, intrinsics, world_from_cam, height: int, width: int) -> None:
+        """Draw the capture's cameras as frusta (at most ``MAX_FRUSTA``, evenly chosen) and their
+        positions, in order, as a polyline; make the cameras' mean up the scene's up and open new
+        browsers at the first camera."""
+        intrinsics = np.asarray(intrinsics, np.float64).reshape(-1, 4)
+        poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
+        if len(poses) == 0:
+            return
+        if len(intrinsics) == 1:
+            intrinsics = np.repeat(intrinsics, len(poses), 0)
+        centres = poses[:, :3, 3]
+        lo, hi = self._scene.field.lo, self._scene.field.hi
+        extent = max(float(np.linalg.norm(hi - lo)), float(np.linalg.norm(centres.max(0) - centres.min(0))))
+        scale = 0.04 * extent
+        scene = self._server.scene
+        for handle in self._camera_handles:
+            handle.remove()
+        self._camera_handles = []
+        visible = self._cameras_input.value
+        for k in np.unique(np.linspace(0, len(poses) - 1, min(len(poses), MAX_FRUSTA)).round().astype(int)):
+            wxyz, pos = viser_pose(poses[k])
+            self._camera_handles.append(scene.add_camera_frustum(
+                f"/cameras/frame_{k:05d}", fov=vertical_fov(intrinsics[k], height), aspect=width / height,
+                scale=scale, thickness=1.5, thickness_units="screen", color=(40, 90, 200), wxyz=wxyz, position=pos,
+                visible=visible))
+        if len(poses) > 1:
+            segments = np.stack([centres[:-1], centres[1:]], 1)
+            self._camera_handles.append(scene.add_line_segments(
+                "/cameras/trajectory", segments, (230, 120, 20), thickness=2.0, thickness_units="screen", visible=visible))
+        up = up_direction(poses)
+        scene.set_up_direction(up)
+        self._place_initial_camera(poses[0], vertical_fov(intrinsics[0], height), up)
+
+    def set_mode(self, mode: str) -> None:
+        """Show ``rgb``, ``depth``, ``opacity`` or ``normal`` (see :mod:`.shading`)."""
+        if mode not in MODES:
+            raise VoxfuseError(f"unknown view mode {mode!r} (one of {', '.join(MODES)})")
+        with self._cond:
+            self._mode = mode
+            self._invalidate()
+        if self._mode_input.value != mode:
+            self._mode_input.value = mode
+
+    def set_render_visible(self, visible: bool) -> None:
+        """Show or hide the rendered field (the frusta and trajectory stay)."""
+        with self._cond:
+            self._show_render = bool(visible)
+            views = list(self._views.values())
+            self._invalidate()
+        if not visible:
+            for view in views:
+                view.client.scene.set_background_image(None)
+        if self._show_input.value != visible:
+            self._show_input.value = visible
+
+    def set_cameras_visible(self, visible: bool) -> None:
+        """Show or hide the capture's frusta and trajectory."""
+        for handle in self._camera_handles:
+            handle.visible = bool(visible)
+        if self._cameras_input.value != visible:
+            self._cameras_input.value = visible
+
+    def clients(self) -> dict[int, viser.ClientHandle]:
+        return self._server.get_clients()
+
+    def close(self) -> None:
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout=10)
+        with contextlib.redirect_stdout(io.StringIO()):
+            self._server.stop()
+
+    def __enter__(self) -> "Viewer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # viser callbacks (on viser's event loop: record state and wake the render thread, never render)
+    async def _on_connect(self, client: viser.ClientHandle) -> None:
+        # async: viser awaits it on its event loop before it hands the first camera message to the
+        # camera callbacks, so that message is not missed (a plain function would run later, on a pool)
+        view = _View(client)
+        with self._cond:
+            self._views[client.client_id] = view
+
+        @client.camera.on_update
+        async def _(camera: viser.CameraHandle) -> None:
+            state = (camera.position.copy(), camera.wxyz.copy(), float(camera.fov), float(camera.aspect))
+            with self._cond:
+                old = view.camera
+                if old is not None and all(np.allclose(a, b, rtol=0, atol=1e-9) for a, b in zip(old, state)):
+                    return
+                view.camera = state
+                view.moved_at = time.perf_counter()
+                view.version += 1
+                self._cond.notify_all()
+
+    async def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._cond:
+            self._views.pop(client.client_id, None)
+
+    def _invalidate(self) -> None:
+        """Mark every view out of date (caller holds the lock)."""
+        for view in self._views.values():
+            view.version += 1
+        self._cond.notify_all()
+
+    # GUI -----------------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui = self._server.gui
+        gui.configure_theme(show_share_button=False, control_width="medium")
+        self._mode_input = gui.add_dropdown("View", MODES, initial_value="rgb")
+        self._show_input = gui.add_checkbox("Show render", True)
+        self._size_input = gui.add_slider("Full quality (px)", min=64, max=1024, step=16, initial_value=self.full_size)
+        self._cameras_input = gui.add_checkbox("Show cameras", True)
+        self._status = gui.add_markdown("waiting for a browser camera")
+        with gui.add_folder("Training"):
+            self._curves_note = gui.add_markdown("no training history")
+            self._psnr_plot = _curve_plot(gui, "train PSNR (dB)", "#d03030", log=False)
+            self._loss_plot = _curve_plot(gui, "loss", "#3060d0", log=True)
+
+        @self._mode_input.on_update
+        def _(_) -> None:
+            if self._mode_input.value != self._mode:
+                self.set_mode(self._mode_input.value)
+
+        @self._show_input.on_update
+        def _(_) -> None:
+            if self._show_input.value != self._show_render:
+                self.set_render_visible(self._show_input.value)
+
+        @self._size_input.on_update
+        def _(_) -> None:
+            with self._cond:
+                self.full_size = int(self._size_input.value)
+                self.resolution.max_side = self.full_size
+                self._invalidate()
+
+        @self._cameras_input.on_update
+        def _(_) -> None:
+            self.set_cameras_visible(self._cameras_input.value)
+
+    def _place_initial_camera(self, world_from_cam, fov, up) -> None:
+        """New browsers open at ``world_from_cam`` (default: outside the scene box, looking at its
+        centre), orbiting a point in front of the camera at the box centre's depth."""
+        lo, hi = self._scene.field.lo, self._scene.field.hi
+        centre = 0.5 * (lo + hi)
+        cam = self._server.initial_camera
+        if world_from_cam is None:
+            cam.position = centre + np.array([1.2, -1.2, 0.9]) * float(np.linalg.norm(hi - lo))
+            cam.look_at = centre
+            return
+        position, forward = world_from_cam[:3, 3], world_from_cam[:3, 2]
+        depth = max(float((centre - position) @ forward), 0.1 * float(np.linalg.norm(hi - lo)))
+        cam.position = position
+        cam.look_at = position + depth * forward
+        cam.up = up
+        cam.fov = fov
+
+    # rendering (the render thread) ---------------------------------------------------------------
+    def _render_loop(self) -> None:
+        while True:
+            with self._cond:
+                if self._closed:
+                    return
+                job, wait = self._next_job(time.perf_counter())
+                if job is None:
+                    self._cond.wait(timeout=wait)
+                    continue
+                scene, mode = self._scene, self._mode
+            try:
+                self._render_job(job, scene, mode)
+            except Exception:  # keep serving; a broken frame must not end the viewer
+                traceback.print_exc(file=sys.stderr)
+                with self._cond:
+                    job.view.rendered_version, job.view.rendered_full = job.version, True
+
+    def _next_job(self, now: float) -> tuple[_Job | None, float | None]:
+        """The next frame to render (caller holds the lock), or how long to wait for one: a moving
+        frame while the camera moved less than ``still_s`` ago, else the full-quality frame."""
+        wait = None
+        if not self._show_render:
+            return None, None
+        for view in self._views.values():
+            if view.camera is None:
+                continue
+            still_for = now - view.moved_at
+            if view.rendered_version != view.version:
+                return _Job(view, view.version, view.camera, still_for >= self.still_s, now), None
+            if not view.rendered_full:
+                if still_for >= self.still_s:
+                    return _Job(view, view.version, view.camera, True, now), None
+                wait = self.still_s - still_for if wait is None else min(wait, self.still_s - still_for)
+        return None, wait
+
+    def _render_job(self, job: _Job, scene: FittedScene, mode: str) -> None:
+        position, wxyz, fov, aspect = job.camera
+        side = self.full_size if job.full else self.resolution.long_side(aspect)
+        intr, pose, height, width = opencv_camera(position, wxyz, fov, aspect, side)
+        t0 = time.perf_counter()
+        interrupted = (lambda: job.view.moved_at > job.started) if job.full else (lambda: False)
+        out = render_in_bands(scene, intr, pose, height, width, interrupted=interrupted)
+        if out is None:  # the camera moved: a moving frame comes next
+            return
+        rgb, z, opacity = out
+        image = shade(mode, rgb, z, opacity, intr, pose, depth_range(pose, scene.field.lo, scene.field.hi))
+        seconds = time.perf_counter() - t0
+        self.resolution.record(seconds, height * width)
+        with self._cond:
+            if self._closed or not self._show_render or self._views.get(job.view.client.client_id) is not job.view:
+                return  # closing, hidden, or the browser has gone
+            job.view.client.scene.set_background_image(image, format="jpeg", jpeg_quality=90 if job.full else 75)
+            job.view.rendered_version, job.view.rendered_full = job.version, job.full
+            self.frames.append(FrameRecord(time.perf_counter(), height, width, job.full, seconds, mode, intr, pose))
+            self.last_image = image
+        self._show_status(height, width, seconds, job.full)
+
+    def _show_status(self, height: int, width: int, seconds: float, full: bool) -> None:
+        now = time.perf_counter()
+        if full or now - self._status_at > 0.5:
+            self._status_at = now
+            kind = "full quality" if full else "moving"
+            self._status.content = f"{width}x{height}, {1000 * seconds:.0f} ms ({kind})"
+
+
+def render_in_bands(scene: FittedScene, intrinsics, world_from_cam, height: int, width: int,
+                    band_rays: int = BAND_RAYS, interrupted=lambda: False):
+    """``scene.render_view`` in bands of rows, checking ``interrupted()`` before each; ``None`` when
+    it says stop. A band of rows ``r0 .. r0 + n`` is the same camera with ``cy' = cy - r0`` and
+    height ``n``, so the bands put together equal one render of the whole view."""
+    rows = max(1, band_rays // width)
+    parts = []
+    for r0 in range(0, height, rows):
+        if interrupted():
+            return None
+        band = np.array([intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3] - r0])
+        parts.append(scene.render_view(band, world_from_cam, min(rows, height - r0), width))
+    return tuple(np.concatenate(p, 0) for p in zip(*parts))
+
+
+def _curve_plot(gui, title: str, colour: str, log: bool):
+    empty = np.zeros(0, np.float64)
+    return gui.add_uplot(
+        (empty, empty),
+        ({"label": "seconds"}, {"label": title, "stroke": colour, "width": 2}),
+        title=title,
+        scales={"x": {"time": False, "auto": True}, "y": {"auto": True, "distr": 3 if log else 1}},
+        aspect=2.0,
+        visible=False,
+    )
+
+
+def _no_share_url(*_args, **_kwargs) -> None:
+    return None
