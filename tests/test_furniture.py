@@ -12,9 +12,8 @@ from conftest import requires_shared, shared_data
 from voxfuse.cli.main import main
 from voxfuse.errors import VoxfuseError
 from voxfuse.io import load_capture
-from voxfuse.sim.dataset import build_dataset, find_meshes, parse_procedural, split_of
+from voxfuse.sim.dataset import build_dataset, find_meshes, parse_procedural, read_mesh, split_of
 from voxfuse.sim.furniture import CATEGORIES, box_lattice, cylinder_lattice, make_furniture, object_seed
-from voxfuse.sim.meshes import load_mesh
 from voxfuse.sim.simulate import SimConfig
 from voxfuse.sim.writer import occupancy_grid
 from voxfuse.voxels import voxelize
@@ -173,7 +172,10 @@ def test_find_meshes_reads_category_folders_of_any_depth(tmp_path):
     assert [(s.category, s.model_id, s.up, s.source) for s in found] == [
         ("chair", "Chair1", "y", "furniture/gonzalez"), ("chair", "abc123", "y", "furniture/shapenet"),
         ("table", "table_0002", "z", "furniture")]
-    assert load_mesh(found[2].path, up=found[2].up).faces.shape == (4, 3)
+    tetra = read_mesh(found[2])  # z-up: the apex (0, 0, 1) must end on top, the base at the bottom
+    assert tetra.faces.shape == (4, 3)
+    assert np.sum(np.isclose(tetra.vertices[:, 1], tetra.vertices[:, 1].max())) == 1
+    assert np.sum(np.isclose(tetra.vertices[:, 1], tetra.vertices[:, 1].min())) == 3
     assert [s.up for s in find_meshes(root, up="y")] == ["y", "y", "y"]
     (root / "chair" / "other").mkdir()
     (root / "chair" / "other" / "Chair1.ply").write_bytes(trimesh.creation.box().export(file_type="ply"))
@@ -188,11 +190,14 @@ def test_every_real_mesh_is_found_and_loads():
     counts = {}
     for name in ("furniture_meshes", "shapenet_chairs", "modelnet40_beds"):
         for s in find_meshes(shared_data(name)):
-            mesh = load_mesh(s.path, up=s.up)
+            mesh = read_mesh(s)
             assert np.linalg.norm(np.ptp(mesh.vertices, axis=0)) == pytest.approx(1.0), s.path
             counts[s.category] = counts.get(s.category, 0) + 1
             if s.path.name in ("sofa_0011.off", "sofa_0020.off", "table_0002.off"):  # header "OFF<n> <m> 0"
                 assert len(mesh.vertices) == {"sofa_0011.off": 2258, "sofa_0020.off": 1173, "table_0002.off": 473}[s.path.name]
             if s.path.suffix == ".off":
                 assert s.up == "z"
+            if s.path.name == "table_0001.off":  # its top (88 % of the area, at +z in the file) is up
+                top = mesh.vertices[:, 1] > mesh.vertices[:, 1].max() - 0.05 * np.ptp(mesh.vertices[:, 1])
+                assert top.sum() > 0.3 * len(mesh.vertices)
     assert counts == {"chair": 13, "sofa": 7, "table": 13, "bed": 2}

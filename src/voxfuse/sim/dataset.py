@@ -6,7 +6,7 @@ either layout: ShapeNet (``SYNSET/MODEL_ID/models/model_normalized.obj``; synset
 ``chair/gonzalez2018/ChairArms1.obj``, ``chair/shapenet/03001627/ID/models/model_normalized.obj``, ...).
 The category is the first folder below the root (a synset id is mapped to its name); the model id is
 the ShapeNet model folder for ``model_normalized.obj`` files, else the file name without suffix.
-``up="auto"`` reads OFF files (ModelNet) as z-up and everything else as y-up.
+``up="auto"`` reads OFF files (ModelNet) as z-up and everything else as y-up (:func:`read_mesh`).
 
 Procedural objects (:mod:`voxfuse.sim.furniture`): ``{category: count}``; object ``k`` of a category
 is ``CATEGORY/CATEGORY_k`` (5 digits), generated from ``object_seed(category, k, cfg.seed)``, which
@@ -30,11 +30,12 @@ from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from ..errors import VoxfuseError
 from .furniture import CATEGORIES, make_furniture
-from .meshes import load_mesh
+from .meshes import ColoredMesh, load_mesh
 from .simulate import SimConfig, simulate
 from .writer import write_capture
 
@@ -60,6 +61,24 @@ def up_axis(path: Path, up: str) -> str:
     if up not in ("y", "z"):
         raise VoxfuseError(f"up axis must be 'auto', 'y' or 'z', got '{up}'")
     return up
+
+
+def read_mesh(src: MeshSource) -> ColoredMesh:
+    """The mesh of ``src``, normalised (bbox centre at the origin, diagonal 1) with +y up. A z-up file is
+    turned by ``R_x(-90 deg)``: ``(x, y, z) -> (x, z, -y)``, so its +z becomes +y (checked on ModelNet's
+    table_0001, whose top is at +z). This does not use ``load_mesh(up="z")``, whose matrix is
+    ``R_x(+90 deg)`` (``y' = -z``) and stands z-up meshes on their heads."""
+    if src.up == "y":
+        return load_mesh(src.path)
+    mesh = load_mesh(src.path, up="y", normalize=False)
+    v = mesh.vertices
+    v = np.stack([v[:, 0], v[:, 2], -v[:, 1]], -1)
+    lo, hi = v.min(0), v.max(0)
+    diag = float(np.linalg.norm(hi - lo))
+    if diag <= 0:
+        raise VoxfuseError(f"{src.path}: the mesh is degenerate (zero-size bounding box)")
+    mesh.vertices = (v - 0.5 * (lo + hi)) / diag
+    return mesh
 
 
 def find_meshes(root: Path, up: str = "auto") -> list[MeshSource]:
@@ -108,7 +127,7 @@ def split_of(category: str, model_id: str, test_fraction: float) -> str:
 def _build_mesh_object(job: tuple[MeshSource, int], out: Path, cfg: SimConfig, test_fraction: float) -> dict:
     src, sim_seed = job
     try:
-        mesh = load_mesh(src.path, up=src.up)
+        mesh = read_mesh(src)
     except VoxfuseError as exc:
         return {"failed": {"mesh": str(src.path), "error": str(exc)}}
     capture_dir = out / src.category / src.model_id
