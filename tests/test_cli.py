@@ -6,8 +6,8 @@ from voxfuse.cli.main import main
 
 def test_train_eval_render_in_process(tmp_path, nerfstudio_dir, capsys):
     run = tmp_path / "run"
-    assert main(["train", str(nerfstudio_dir), "--out", str(run), "--iters", "40", "--preset", "tiny", "--quiet"]) == 0
-    assert json.loads((run / "config.json").read_text())["train"]["iters"] == 40
+    assert main(["train", str(nerfstudio_dir), "--out", str(run), "--iters", "300", "--preset", "tiny", "--quiet"]) == 0
+    assert json.loads((run / "config.json").read_text())["train"]["iters"] == 300
     assert main(["eval", str(run)]) == 0
     metrics = json.loads((run / "metrics.json").read_text())
     for key in ("psnr", "ssim", "mse", "rmse", "mae", "depth_mae_m", "depth_rmse_m", "n_images",
@@ -19,8 +19,8 @@ def test_train_eval_render_in_process(tmp_path, nerfstudio_dir, capsys):
     assert len(list((tmp_path / "orbit").glob("rgb_*.png"))) == 3
     assert json.loads((tmp_path / "orbit" / "transforms.json").read_text())["frames"][0]["w"] == 32
     # resuming with a larger budget continues from the checkpoint
-    assert main(["train", str(nerfstudio_dir), "--out", str(run), "--iters", "60", "--resume", "--quiet"]) == 0
-    assert json.loads((run / "train_summary.json").read_text())["iterations"] == 60
+    assert main(["train", str(nerfstudio_dir), "--out", str(run), "--iters", "320", "--resume", "--quiet"]) == 0
+    assert json.loads((run / "train_summary.json").read_text())["iterations"] == 320
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
@@ -37,13 +37,15 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 
 def test_refuses_to_overwrite_a_run(tmp_path, nerfstudio_dir, capsys):
     run = tmp_path / "run"
-    assert main(["train", str(nerfstudio_dir), "--out", str(run), "--iters", "5", "--preset", "tiny", "--quiet"]) == 0
+    # 5 iterations fit nothing: the run is written, and reported as collapsed (exit 3, with the reason)
+    assert main(["train", str(nerfstudio_dir), "--out", str(run), "--iters", "5", "--preset", "tiny", "--quiet"]) == 3
+    assert "the field collapsed" in capsys.readouterr().err
     assert main(["train", str(nerfstudio_dir), "--out", str(run), "--iters", "5", "--quiet"]) == 2
     assert "--resume" in capsys.readouterr().err
 
 
 def test_demo_runs_end_to_end(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path / "demo"), "--max-seconds", "4", "--views", "10", "--size", "24"]) == 0
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--max-seconds", "8", "--views", "10", "--size", "24"]) == 0
     out = capsys.readouterr().out
     assert "demo summary" in out
     assert (tmp_path / "demo" / "run" / "metrics.json").is_file()

@@ -43,10 +43,10 @@ def run(args) -> int:
     write_nerfstudio(render_capture(args.views, args.size), capture_dir)
     print(f"generated {args.views} RGB-D views at {args.size}x{args.size} in {capture_dir}")
     train_args = _parse(train_cmd, ["train", str(capture_dir), "--out", str(run_dir), "--max-seconds", str(args.max_seconds)])
-    train_cmd.run(train_args)
+    code = train_cmd.run(train_args)  # 3 = the field collapsed: still evaluated and shown, then reported
     m = evaluate_run(run_dir)
     render_cmd.run(_parse(render_cmd, ["render", str(run_dir), "--out", str(out / "orbit"), "--orbit", "24"]))
     summary = {k: m[k] for k in ("psnr", "ssim", "mae", "depth_mae_m", "n_images", "train_seconds") if k in m}
     print("demo summary:", json.dumps(summary))
     print(f"look at {run_dir / 'contact_sheet.png'} (render | truth | error), {run_dir / 'loss.png'} and {out / 'orbit'}")
-    return 0
+    return code

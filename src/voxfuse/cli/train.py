@@ -30,6 +30,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--iters", type=int, metavar="N", help="stop after N iterations (default %d)" % RunConfig().train.iters)
     p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (runs bounded by --iters repeat exactly)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--checkpoint-every", type=float, metavar="S",
+                   help="seconds between checkpoints (default %g; a kill loses at most this much training)"
+                   % RunConfig().train.checkpoint_every_s)
     p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="named configuration")
     p.add_argument("--bbox", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="scene box in world units (default: from depth or cameras)")
@@ -45,6 +48,10 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--refine-poses", action="store_true",
                    help="optimise a per-frame SE(3) correction of the training cameras with the field; writes "
                    "RUN/refined_transforms.json")
+    p.add_argument("--view", action="store_true",
+                   help="watch the fit in a web browser (the viewer of `voxfuse view`, updated every second; it "
+                   "stays open after training until Ctrl-C)")
+    p.add_argument("--port", type=int, default=8080, metavar="P", help="viewer port with --view (default 8080)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -70,6 +77,8 @@ def resolve_config(args) -> RunConfig:
         train["masks"] = args.masks
     if args.refine_poses:
         train["refine_poses"] = True
+    if args.checkpoint_every is not None:
+        train["checkpoint_every_s"] = args.checkpoint_every
     cfg.train = dataclasses.replace(cfg.train, **train)
     cfg.capture = str(args.capture.resolve())
     cfg.format = args.format
@@ -89,6 +98,8 @@ def run(args) -> int:
             budget["iters"] = args.iters
         if args.max_seconds is not None:
             budget["max_seconds"] = args.max_seconds
+        if args.checkpoint_every is not None:
+            budget["checkpoint_every_s"] = args.checkpoint_every
         cfg.train = dataclasses.replace(cfg.train, **budget)
         resume_from["config"] = cfg.to_dict()
     else:
@@ -101,14 +112,60 @@ def run(args) -> int:
     print(f"capture: {capture.source}, {capture.n_frames} frames {capture.width}x{capture.height}, "
           f"{len(capture.splits['train'])} train / {len(capture.splits['test'])} test, "
           f"depth: {'yes' if capture.depths is not None else 'no'}")
+    live = LiveView(capture, args.port) if args.view else None
     try:
-        summary = fit(capture, cfg, args.out, resume_from, show_progress=False if args.quiet else None, started_at=started_at)
+        summary = fit(capture, cfg, args.out, resume_from, show_progress=False if args.quiet else None,
+                      started_at=started_at, observer=live)
     except KeyboardInterrupt:
         print(f"interrupted: checkpoint saved in {args.out}; continue with --resume", file=sys.stderr)
+        if live is not None:
+            live.close()
         return 130
     for note in summary["warnings"]:
         print(f"warning: {note}", file=sys.stderr)
     print(f"trained {summary['iterations']} iterations in {summary['loop_seconds']:.1f} s (+ {summary['compile_seconds']:.1f} s "
           f"compiling, {summary['wall_seconds']:.1f} s in all), train PSNR {summary['train_psnr']} dB; grid {summary['grid_shape']}; "
           f"run in {args.out} (summary: train_summary.json)")
+    if live is not None:
+        live.wait()
     return 3 if summary["health"]["collapsed"] else 0
+
+
+class LiveView:
+    """``--view``: the web viewer, opened at the first update from the fit (the port is checked
+    before fitting starts, so a busy port fails at once)."""
+
+    def __init__(self, capture, port: int):
+        from ..viewer.network import LOCAL_HOST, check_port_free
+
+        check_port_free(LOCAL_HOST, port)
+        self.capture, self.port, self.viewer = capture, port, None
+
+    def __call__(self, scene, history) -> None:
+        if self.viewer is None:
+            from ..viewer import Viewer
+
+            self.viewer = Viewer(scene, port=self.port)
+            c = self.capture
+            self.viewer.set_cameras(c.intrinsics, c.world_from_cam, c.height, c.width)
+            print(f"viewer at {self.viewer.url}", file=sys.stderr, flush=True)
+        else:
+            self.viewer.update_scene(scene)
+        self.viewer.add_history(history)
+
+    def wait(self) -> None:
+        """Keep serving the final field until Ctrl-C."""
+        if self.viewer is None:
+            return
+        print(f"training done; the viewer stays at {self.viewer.url} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+        try:
+            while True:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self.viewer is not None:
+            self.viewer.close()

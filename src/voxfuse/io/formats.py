@@ -8,6 +8,7 @@ from typing import Callable
 from ..errors import VoxfuseError
 from ..types import Capture
 from .blender import is_blender, load_blender
+from .memory import check_capture_fits
 from .nerfstudio import is_nerfstudio, load_nerfstudio
 from .sevenscenes import is_7scenes, load_7scenes
 from .tum import is_tum, load_tum_rgbd
@@ -21,15 +22,16 @@ FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[..., Capture]]] = {
 
 
 def detect_format(path: Path) -> str:
-    """The first format whose detector accepts ``path`` (a folder, or a transforms.json file)."""
+    """The first format whose detector accepts ``path``: a folder, a Blender ``transforms_*.json``,
+    or any other ``.json`` file as nerfstudio (``transforms.json``, ``refined_transforms.json``)."""
     path = Path(path)
     if not path.exists():
         raise VoxfuseError(f"{path}: no such file or folder")
     if path.is_file():
-        if path.name == "transforms.json":
-            return "nerfstudio"
         if path.name.startswith("transforms_") and path.suffix == ".json":
             return "blender"
+        if path.suffix == ".json":
+            return "nerfstudio"
         raise VoxfuseError(f"{path}: give the capture folder (or a transforms.json), not this file")
     for name, (detect, _) in FORMATS.items():
         if detect(path):
@@ -41,7 +43,11 @@ def detect_format(path: Path) -> str:
 
 
 def load_capture(path: Path, fmt: str | None = None, downscale: int = 1) -> Capture:
-    """Load a capture in the named format (detected when ``fmt`` is None), resized by ``downscale``."""
+    """Load a capture in the named format (detected when ``fmt`` is None), resized by ``downscale``.
+
+    Before any frame is decoded, the memory it needs is estimated from the metadata
+    (:func:`voxfuse.io.memory.check_capture_fits`): a capture too large for the machine is an error
+    with the estimate and a ``--downscale`` that fits."""
     path = Path(path)
     if downscale < 1:
         raise VoxfuseError(f"--downscale must be a positive integer, got {downscale}")
@@ -52,4 +58,5 @@ def load_capture(path: Path, fmt: str | None = None, downscale: int = 1) -> Capt
         raise VoxfuseError(f"{path}: no such file or folder")
     if path.is_file() and fmt == "blender":
         path = path.parent
+    check_capture_fits(path, fmt, downscale)
     return FORMATS[fmt][1](path, downscale=downscale)

@@ -6,7 +6,9 @@ optionally ``camera_angle_y``), at the top level or per frame; OPENCV distortion
 Optional per-frame ``depth_file_path`` (16-bit PNG) scaled by ``depth_unit_scale_factor``
 (metres per unit, default 1e-3 = millimetres; raw values listed in the voxfuse key
 ``depth_invalid_values``, default ``[0]``, become 0 = invalid, e.g. ``[0, 65535]`` for 7-Scenes
-PNGs) and ``timestamp`` (seconds). Splits come from
+PNGs) and ``timestamp`` (seconds). The voxfuse key ``background`` (RGB in [0, 1]) composites
+images with an alpha channel over that colour (as Blender captures are) and is the capture's
+background. Splits come from
 ``train_filenames``/``test_filenames`` if present, else every 8th frame is held out.
 
 voxfuse's IMU extension (written by ``voxfuse simulate``): top-level ``imu_path`` (an EuRoC-style
@@ -23,7 +25,8 @@ import numpy as np
 from ..conventions import opencv_from_opengl_pose
 from ..errors import VoxfuseError
 from ..types import Capture
-from .common import holdout_splits, matrix4, read_json, scale_intrinsics
+from .common import (holdout_splits, json_int, json_list, json_number, json_object, json_text, json_vector, matrix4,
+                     read_json, scale_intrinsics)
 from .euroc import read_euroc_imu
 from .images import downscale_depth, downscale_image, read_depth, read_mask, read_rgb
 
@@ -35,18 +38,20 @@ def is_nerfstudio(folder: Path) -> bool:
 
 
 def _intrinsics(meta: dict, frame: dict, w: int, h: int, where: str) -> np.ndarray:
-    get = lambda k: frame.get(k, meta.get(k))  # noqa: E731
-    fx, fy = get("fl_x"), get("fl_y")
+    def get(key, default=None, positive=False):
+        value = frame.get(key, meta.get(key))
+        return default if value is None else json_number(value, where, key, positive)
+
+    fx, fy = get("fl_x", positive=True), get("fl_y", positive=True)
     if fx is None:
-        ang_x = get("camera_angle_x")
+        ang_x = get("camera_angle_x", positive=True)
         if ang_x is None:
             raise VoxfuseError(f"{where}: needs 'fl_x' or 'camera_angle_x'")
-        fx = 0.5 * w / np.tan(0.5 * float(ang_x))
+        fx = 0.5 * w / np.tan(0.5 * ang_x)
     if fy is None:
-        ang_y = get("camera_angle_y")
-        fy = 0.5 * h / np.tan(0.5 * float(ang_y)) if ang_y is not None else fx
-    cx, cy = get("cx"), get("cy")
-    return np.array([fx, fy, 0.5 * w if cx is None else cx, 0.5 * h if cy is None else cy], np.float64)
+        ang_y = get("camera_angle_y", positive=True)
+        fy = 0.5 * h / np.tan(0.5 * ang_y) if ang_y is not None else fx
+    return np.array([fx, fy, get("cx", 0.5 * w), get("cy", 0.5 * h)], np.float64)
 
 
 def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
@@ -54,36 +59,42 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
     meta_path = path if path.suffix == ".json" else path / "transforms.json"
     folder = meta_path.parent
     meta = read_json(meta_path)
-    frames = meta.get("frames")
+    frames = json_list(meta.get("frames", []), str(meta_path), "frames")
     if not frames:
         raise VoxfuseError(f"{meta_path}: no frames listed")
-    axes = meta.get("camera_axes", "opengl").lower()
-    if axes not in ("opengl", "opencv"):
-        raise VoxfuseError(f"{meta_path}: camera_axes must be 'opengl' or 'opencv', got '{axes}'")
-    depth_scale = float(meta.get("depth_unit_scale_factor", 1e-3))
-    depth_invalid = tuple(int(v) for v in meta.get("depth_invalid_values", [0]))
+    axes = meta.get("camera_axes", "opengl")
+    if axes not in ("opengl", "opencv", "OpenGL", "OpenCV"):
+        raise VoxfuseError(f"{meta_path}: camera_axes must be 'opengl' or 'opencv', got {axes!r}")
+    axes = axes.lower()
+    depth_scale = json_number(meta.get("depth_unit_scale_factor", 1e-3), str(meta_path), "depth_unit_scale_factor", positive=True)
+    depth_invalid = tuple(json_int(v, str(meta_path), "depth_invalid_values")
+                          for v in json_list(meta.get("depth_invalid_values", [0]), str(meta_path), "depth_invalid_values"))
+    background = None
+    if meta.get("background") is not None:
+        background = json_vector(meta["background"], str(meta_path), "background", 3).astype(np.float32)
     images, depths, masks, intr, dist, poses, stamps, names = [], [], [], [], [], [], [], []
     for k, fr in enumerate(frames):
         where = f"{meta_path} frame {k}"
+        fr = json_object(fr, where)
         if "file_path" not in fr or "transform_matrix" not in fr:
             raise VoxfuseError(f"{where}: needs 'file_path' and 'transform_matrix'")
-        img_path = folder / fr["file_path"]
-        img = read_rgb(img_path)
+        img_path = folder / json_text(fr["file_path"], where, "file_path")
+        img = read_rgb(img_path, background=background)
         h, w = img.shape[:2]
         exp_w, exp_h = fr.get("w", meta.get("w")), fr.get("h", meta.get("h"))
-        if (exp_w is not None and int(exp_w) != w) or (exp_h is not None and int(exp_h) != h):
+        if (exp_w is not None and json_number(exp_w, where, "w") != w) or (exp_h is not None and json_number(exp_h, where, "h") != h):
             raise VoxfuseError(f"{img_path}: image is {w}x{h} but transforms.json says {exp_w}x{exp_h}")
         intr.append(scale_intrinsics(_intrinsics(meta, fr, w, h, where), downscale))
-        dist.append([float(fr.get(key, meta.get(key, 0.0))) for key in DISTORTION_KEYS])
+        dist.append([json_number(fr.get(key, meta.get(key, 0.0)), where, key) for key in DISTORTION_KEYS])
         images.append(downscale_image(img, downscale))
         if "depth_file_path" in fr:
-            dpath = folder / fr["depth_file_path"]
+            dpath = folder / json_text(fr["depth_file_path"], where, "depth_file_path")
             depth = read_depth(dpath, depth_scale, depth_invalid)
             if depth.shape != (h, w):
                 raise VoxfuseError(f"{dpath}: depth is {depth.shape[1]}x{depth.shape[0]} but the image is {w}x{h}")
             depths.append(downscale_depth(depth, downscale))
         if "mask_path" in fr:
-            mpath = folder / fr["mask_path"]
+            mpath = folder / json_text(fr["mask_path"], where, "mask_path")
             mask = read_mask(mpath)
             if mask.shape != (h, w):
                 raise VoxfuseError(f"{mpath}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is {w}x{h}")
@@ -91,7 +102,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
         pose = matrix4(fr["transform_matrix"], where)
         poses.append(opencv_from_opengl_pose(pose) if axes == "opengl" else pose)
         if "timestamp" in fr:
-            stamps.append(float(fr["timestamp"]))
+            stamps.append(json_number(fr["timestamp"], where, "timestamp"))
         names.append(str(Path(fr["file_path"]).with_suffix("")))
     n = len(frames)
     if depths and len(depths) != n:
@@ -107,20 +118,20 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
     if "train_filenames" in meta and "test_filenames" in meta:
         by_name = {str(Path(fr["file_path"])): i for i, fr in enumerate(frames)}
         for split in ("train", "test"):
-            missing = [f for f in meta[f"{split}_filenames"] if str(Path(f)) not in by_name]
+            key = f"{split}_filenames"
+            listed = [json_text(f, str(meta_path), key) for f in json_list(meta[key], str(meta_path), key)]
+            missing = [f for f in listed if str(Path(f)) not in by_name]
             if missing:
                 raise VoxfuseError(f"{meta_path}: {split}_filenames lists unknown files, e.g. {missing[0]}")
-            splits[split] = np.array([by_name[str(Path(f))] for f in meta[f"{split}_filenames"]], np.int64)
+            splits[split] = np.array([by_name[str(Path(f))] for f in listed], np.int64)
     distortion = np.array(dist, np.float64)
     imu = imu_from_cam = gravity = None
     if "imu_path" in meta:
-        imu = read_euroc_imu(folder / meta["imu_path"])
+        imu = read_euroc_imu(folder / json_text(meta["imu_path"], str(meta_path), "imu_path"))
         if not stamps:
             raise VoxfuseError(f"{meta_path}: has 'imu_path' but the frames have no 'timestamp'")
         imu_from_cam = matrix4(meta.get("imu_from_cam", np.eye(4).tolist()), f"{meta_path} imu_from_cam")
-        gravity = np.asarray(meta.get("gravity_world", [0.0, 0.0, -9.81]), np.float64)
-        if gravity.shape != (3,):
-            raise VoxfuseError(f"{meta_path}: gravity_world must be a 3-vector")
+        gravity = json_vector(meta.get("gravity_world", [0.0, 0.0, -9.81]), str(meta_path), "gravity_world", 3)
     return Capture(
         images=np.stack(images),
         intrinsics=np.stack(intr),
@@ -131,6 +142,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
         timestamps=np.array(stamps) if stamps else None,
         splits=splits,
         frame_names=names,
+        background=background,
         source=f"nerfstudio:{meta_path}",
         imu=imu,
         imu_from_cam=imu_from_cam,

@@ -33,12 +33,12 @@ class DensityGrid:
 
 
 def _march_args(rays, lo, hi, occupancy, step, near, far, offsets) -> tuple:
-    origins = _f32(rays.origins.numpy())
+    origins = _f32(rays.origins.detach().numpy())
     n = origins.shape[0]
     offs = np.full(n, 0.5, np.float32) if offsets is None else _f32(offsets)
     cell = _f32((np.asarray(hi) - np.asarray(lo)) / np.array(occupancy.shape))
     occ = np.ascontiguousarray(occupancy, dtype=np.bool_)
-    return (origins, _f32(rays.dirs.numpy()), offs, _f32(lo), _f32(hi), occ, cell,
+    return (origins, _f32(rays.dirs.detach().numpy()), offs, _f32(lo), _f32(hi), occ, cell,
             np.float32(step), np.float32(near), np.float32(far))
 
 

@@ -21,14 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
-from ..conventions import opengl_from_opencv_pose
 from ..errors import VoxfuseError
 from ..io.common import read_json
 from ..io.euroc import write_euroc_imu
 from ..io.formats import detect_format, load_capture
-from ..io.tum import TUM_DEPTH_METRES_PER_UNIT, _file_list, _nearest, write_tum_trajectory
+from ..io.posed_transforms import SourceFiles, image_size, source_files, write_posed_transforms
+from ..io.tum import _file_list, write_tum_trajectory
 from ..sensors.imu_noise import IMU_PRESETS, add_imu_noise
 from ..types import Capture
 from .fitted_trajectory import FittedTrajectory, pose_deviation
@@ -40,64 +39,6 @@ GRAVITY_M_S2 = 9.81
 GRAVITY_FILE = "gravity-direction.txt"
 #: Formats whose frames form one continuous path (Blender captures are independent views).
 SUPPORTED_FORMATS = ("7scenes", "tum", "nerfstudio")
-
-
-@dataclass
-class SourceFiles:
-    """Where each frame's original files are: ``images[k]``, ``depths[k]`` / ``masks[k]`` (None when
-    the capture has none), depth PNG units (metres per unit) and the raw values meaning "no depth"."""
-
-    images: list[Path]
-    depths: list[Path] | None
-    masks: list[Path] | None
-    depth_unit_scale: float
-    depth_invalid: tuple[int, ...]
-    splits: dict[str, list[str]] | None = None  # nerfstudio train/test file lists, as original paths
-
-
-def _seven_scenes_files(folder: Path, capture: Capture) -> SourceFiles:
-    images = []
-    for stem in capture.frame_names:
-        jpg = folder / f"{stem}.color.jpg"
-        images.append(jpg if jpg.exists() else folder / f"{stem}.color.png")
-    depths = [folder / f"{stem}.depth.png" for stem in capture.frame_names]
-    return SourceFiles(images, depths, None, 1e-3, (0, 65535))
-
-
-def _tum_files(folder: Path, capture: Capture) -> SourceFiles:
-    # The same association as the loader: each kept colour frame takes the nearest depth frame.
-    rgb_t, rgb_files = _file_list(folder, "rgb.txt")
-    depth_t, depth_files = _file_list(folder, "depth.txt")
-    rgb_idx, _ = _nearest(capture.timestamps, rgb_t)
-    depth_idx, _ = _nearest(capture.timestamps, depth_t)
-    return SourceFiles([rgb_files[i] for i in rgb_idx], [depth_files[i] for i in depth_idx], None,
-                       TUM_DEPTH_METRES_PER_UNIT, (0,))
-
-
-def _nerfstudio_files(path: Path) -> SourceFiles:
-    meta_path = path if path.suffix == ".json" else path / "transforms.json"
-    meta = read_json(meta_path)
-    frames = meta["frames"]
-    folder = meta_path.parent
-
-    def paths(key):
-        return [folder / fr[key] for fr in frames] if all(key in fr for fr in frames) else None
-
-    splits = None
-    if "train_filenames" in meta and "test_filenames" in meta:
-        splits = {s: [str(folder / f) for f in meta[f"{s}_filenames"]] for s in ("train", "test")}
-    return SourceFiles(paths("file_path"), paths("depth_file_path"), paths("mask_path"),
-                       float(meta.get("depth_unit_scale_factor", 1e-3)),
-                       tuple(int(v) for v in meta.get("depth_invalid_values", [0])), splits)
-
-
-def source_files(path: Path, fmt: str, capture: Capture) -> SourceFiles:
-    """The original files of every frame of ``capture`` (loaded from ``path`` in format ``fmt``)."""
-    if fmt == "7scenes":
-        return _seven_scenes_files(path, capture)
-    if fmt == "tum":
-        return _tum_files(path, capture)
-    return _nerfstudio_files(path)
 
 
 def frame_times(capture: Capture, fps: float | None) -> tuple[np.ndarray, str]:
@@ -195,44 +136,13 @@ def motion_summary(imu: SyntheticImu) -> dict:
     }
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    if not path.is_file():
-        raise VoxfuseError(f"{path}: file not found")
-    with Image.open(path) as img:
-        return img.size
-
-
 def write_imu_capture(out: Path, capture: Capture, files: SourceFiles, imu: SyntheticImu, downscale: int,
                       settings: dict) -> Path:
     """Write ``out/transforms.json`` (+ imu.csv, groundtruth.txt, simulate_imu.json) pointing at the
     original files. ``capture`` was loaded at ``downscale``, so the original intrinsics are
     ``downscale`` times its own (exact: loading divides them by the factor)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    w, h = _image_size(files.images[0])
-    intr = capture.intrinsics * downscale
-    same_intr = bool(np.all(intr == intr[0]))
-    frames = []
-    for k in range(capture.n_frames):
-        fr = {"file_path": str(files.images[k].resolve())}
-        if files.depths is not None:
-            fr["depth_file_path"] = str(files.depths[k].resolve())
-        if files.masks is not None:
-            fr["mask_path"] = str(files.masks[k].resolve())
-        fr["transform_matrix"] = opengl_from_opencv_pose(capture.world_from_cam[k]).tolist()
-        fr["timestamp"] = float(imu.frame_times[k])
-        if not same_intr:
-            fr.update(zip(("fl_x", "fl_y", "cx", "cy"), map(float, intr[k])))
-        if capture.distortion is not None:
-            fr.update(zip(("k1", "k2", "p1", "p2"), map(float, capture.distortion[k])))
-        frames.append(fr)
-    meta = {"camera_model": "OPENCV", "camera_axes": "opengl", "w": w, "h": h}
-    if same_intr:
-        meta.update(zip(("fl_x", "fl_y", "cx", "cy"), map(float, intr[0])))
-    meta.update({
-        "depth_unit_scale_factor": files.depth_unit_scale,
-        "depth_invalid_values": list(files.depth_invalid),
-        "frames": frames,
+    extra = {
         "imu_path": "imu.csv",
         "imu_from_cam": imu.imu_from_cam.tolist(),
         "gravity_world": imu.gravity_world.tolist(),
@@ -240,14 +150,11 @@ def write_imu_capture(out: Path, capture: Capture, files: SourceFiles, imu: Synt
         "imu_synthetic": "SYNTHETIC IMU (voxfuse simulate-imu): read off a spline through the ground-truth "
                          "poses, not measured; see simulate_imu.json",
         "source_capture": settings["source"],
-    })
-    if files.splits is not None:
-        meta["train_filenames"] = [str(Path(f).resolve()) for f in files.splits["train"]]
-        meta["test_filenames"] = [str(Path(f).resolve()) for f in files.splits["test"]]
+    }
+    write_posed_transforms(out / "transforms.json", capture, files, capture.world_from_cam, downscale, imu.frame_times, extra)
     write_euroc_imu(out / "imu.csv", imu.times, imu.gyro, imu.accel)
     write_tum_trajectory(out / "groundtruth.txt", imu.times, imu.world_from_imu)
     (out / "simulate_imu.json").write_text(json.dumps(settings, indent=2))
-    (out / "transforms.json").write_text(json.dumps(meta, indent=2))
     return out / "transforms.json"
 
 
@@ -260,7 +167,7 @@ def simulate_capture_imu(path: Path, out: Path, rate: float = 200.0, noise: str 
     if fmt not in SUPPORTED_FORMATS:
         raise VoxfuseError(f"{path}: simulate-imu needs a continuous camera path ({', '.join(SUPPORTED_FORMATS)} "
                            f"captures); a {fmt} capture is a set of independent views")
-    downscale = 8 if min(_image_size(_first_image(path, fmt))) >= 64 else 1  # poses and times only: load small
+    downscale = 8 if min(image_size(_first_image(path, fmt))) >= 64 else 1  # poses and times only: load small
     capture = load_capture(path, fmt, downscale=downscale)
     files = source_files(path, fmt, capture)
     times, time_source = frame_times(capture, fps)

@@ -13,7 +13,9 @@ out of the stacked corrections. The refined cameras therefore stay in the given 
 held-out cameras (which keep their given poses) still line up with the field.
 
 **IMU.** Where the capture has a gyroscope, ``gyro_rotation_loss`` keeps the relative rotation of
-consecutive training frames ``R_i'^T R_j'`` close to the preintegrated gyroscope's.
+consecutive training frames ``R_i'^T R_j'`` close to the preintegrated gyroscope's
+``G_k Exp(-b dt_k)``, with a learned constant gyro bias ``b`` (camera axes, rad/s; first order in
+``b dt``, which is below 1e-2 rad for real gyros between frames).
 """
 
 from __future__ import annotations
@@ -64,19 +66,50 @@ def gauge_basis(centres: np.ndarray) -> np.ndarray:
     return q.T
 
 
-class PoseCorrections:
-    """Learnable ``xi`` ``[F, 6]`` for the training frames, their Adam optimiser and the gauge."""
+class GyroPrior:
+    """Gyroscope relative rotations between consecutive training frames: rows ``pairs`` ``[K, 2]``,
+    ``cam_i_from_cam_j`` rotations ``rel`` ``[K, 3, 3]`` and intervals ``dt`` ``[K]`` (s)."""
 
-    def __init__(self, world_from_cam: np.ndarray, lr: float, state: dict | None = None):
+    def __init__(self, pairs: np.ndarray, rel: np.ndarray, dt: np.ndarray):
+        self.pairs = torch.from_numpy(np.asarray(pairs, np.int64))
+        self.rel = torch.from_numpy(np.asarray(rel, np.float32))
+        self.dt = torch.from_numpy(np.asarray(dt, np.float32))
+
+    @classmethod
+    def from_capture(cls, capture, train_idx) -> "GyroPrior | None":
+        """From the capture's IMU (None without a gyroscope, extrinsic or timestamps)."""
+        imu = capture.imu
+        if imu is None or imu.gyro is None or capture.imu_from_cam is None or capture.timestamps is None:
+            return None
+        from ..poses.imu import camera_relative_rotation
+
+        order = np.argsort(capture.timestamps[train_idx])
+        t = capture.timestamps[train_idx][order]
+        pairs = np.stack([order[:-1], order[1:]], 1)
+        rel = [camera_relative_rotation(imu, t[k], t[k + 1], capture.imu_from_cam) for k in range(len(t) - 1)]
+        return cls(pairs, np.stack(rel), np.diff(t))
+
+    def loss(self, poses: torch.Tensor, bias_cam: torch.Tensor) -> torch.Tensor:
+        return gyro_rotation_loss(poses, self.pairs, self.rel @ so3_exp(-bias_cam[None] * self.dt[:, None]))
+
+
+class PoseCorrections:
+    """Learnable ``xi`` ``[F, 6]`` for the training frames (and a gyro bias when a gyroscope prior
+    is given), their Adam optimiser and the gauge."""
+
+    def __init__(self, world_from_cam: np.ndarray, lr: float, state: dict | None = None, gyro: GyroPrior | None = None):
         self.given = torch.from_numpy(np.ascontiguousarray(world_from_cam, np.float32))
         self.xi = torch.zeros(len(world_from_cam), 6, requires_grad=True)
-        self.optimiser = torch.optim.Adam([self.xi], lr=lr)
+        self.gyro = gyro
+        self.gyro_bias = torch.zeros(3, requires_grad=True)
+        self.optimiser = torch.optim.Adam([self.xi, self.gyro_bias], lr=lr)
         self.lr = lr
         basis = gauge_basis(np.asarray(world_from_cam)[:, :3, 3])
         self._gauge = torch.from_numpy(basis.astype(np.float32))
         if state is not None:
             with torch.no_grad():
                 self.xi.copy_(state["xi"])
+                self.gyro_bias.copy_(state["gyro_bias"])
             self.optimiser.load_state_dict(state["optimiser"])
 
     def poses(self) -> torch.Tensor:
@@ -85,6 +118,9 @@ class PoseCorrections:
         top = torch.cat([rot, (self.given[:, :3, 3] + self.xi[:, 3:])[:, :, None]], -1)
         bottom = self.given[:, 3:, :]
         return torch.cat([top, bottom], 1)
+
+    def gyro_loss(self, poses: torch.Tensor) -> torch.Tensor | None:
+        return None if self.gyro is None else self.gyro.loss(poses, self.gyro_bias)
 
     def step(self, lr_scale: float) -> None:
         """Adam step, then remove the gauge component: ``xi -= G^T (G xi)``."""
@@ -101,7 +137,8 @@ class PoseCorrections:
             return self.poses().double().numpy()
 
     def state(self) -> dict:
-        return {"xi": self.xi.detach().clone(), "optimiser": self.optimiser.state_dict()}
+        return {"xi": self.xi.detach().clone(), "gyro_bias": self.gyro_bias.detach().clone(),
+                "optimiser": self.optimiser.state_dict()}
 
 
 def gyro_rotation_loss(poses: torch.Tensor, pairs: torch.Tensor, gyro_rel: torch.Tensor) -> torch.Tensor:

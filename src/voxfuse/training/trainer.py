@@ -16,6 +16,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -25,6 +26,8 @@ from ..conventions import t_from_z, z_from_t
 from ..errors import VoxfuseError
 from ..fields.bounds import depth_points, scene_bounds
 from ..fields.voxel_field import VoxelField
+from ..io.formats import detect_format
+from ..io.posed_transforms import source_files, write_posed_transforms
 from ..rendering.render import RenderSettings, render_rays
 from ..runs import Background, FittedScene
 from ..types import Capture
@@ -33,11 +36,12 @@ from .config import RunConfig
 from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
-from .pose_refinement import PoseCorrections
+from .pose_refinement import GyroPrior, PoseCorrections
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
 MIN_OCCUPIED_CELLS = 27  # fewer occupied cells than this at a growth: the box is kept, not tightened
 LOG_EVERY_S = 10.0
+OBSERVE_EVERY_S = 1.0  # how often an observer (the live viewer) is handed the scene and the curves
 COLLAPSE_CHECK_RAYS = 8192
 
 
@@ -101,7 +105,9 @@ def initial_state(capture: Capture, cfg: RunConfig) -> TrainState:
     }[mode]()
     scene = FittedScene(field, bg, field.occupancy(0.0), RenderSettings(weight_threshold=0.0))
     opt_d, opt_f = _grid_optimisers(cfg, field)
-    poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses) if cfg.train.refine_poses else None
+    poses = None
+    if cfg.train.refine_poses:
+        poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses, gyro=GyroPrior.from_capture(capture, train_idx))
     return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(cfg.train.seed),
                       history=[], poses=poses, notes=[])
 
@@ -141,7 +147,9 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
     rng.bit_generator.state = saved["rng"]
     poses = None
     if cfg.train.refine_poses:
-        poses = PoseCorrections(capture.world_from_cam[capture.splits["train"]], cfg.train.lr_poses, saved.get("poses"))
+        train_idx = capture.splits["train"]
+        poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses, saved.get("poses"),
+                                GyroPrior.from_capture(capture, train_idx))
     return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
                       poses, saved.get("it_at_growth", 0), saved.get("notes", []))
 
@@ -188,14 +196,19 @@ def grow(state: TrainState, cfg: RunConfig) -> None:
 
 
 def growth_due(state: TrainState, cfg: RunConfig, progress: float) -> bool:
-    """The next growth is due when ``progress`` passed its point and the current phase has had
-    ``min_phase_iters`` iterations (capped at the phase's share of an iteration budget)."""
+    """The next growth is due when ``progress`` passed its point, the current phase has had
+    ``min_phase_iters`` iterations (capped at the phase's share of an iteration budget) and, for the
+    first growth, the coarse field holds a surface (MIN_OCCUPIED_CELLS cells above the occupancy
+    threshold): growing an unfitted field would leave every cell skipped by the sampler, and so
+    empty for good."""
     t = cfg.train
     k = state.grown
     if k >= len(t.grow_at) or progress < t.grow_at[k]:
         return False
     share = (t.grow_at[k] - (t.grow_at[k - 1] if k else 0.0)) * t.iters
-    return state.it - state.it_at_growth >= min(t.min_phase_iters, int(share))
+    if state.it - state.it_at_growth < min(t.min_phase_iters, int(share)):
+        return False
+    return k > 0 or int(state.scene.field.occupancy(t.occupancy_alpha).sum()) >= MIN_OCCUPIED_CELLS
 
 
 def current_poses(state: TrainState, data: TrainFrames) -> torch.Tensor:
@@ -214,7 +227,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     offsets = state.rng.random(t.batch_rays)
     rows = torch.from_numpy(flat // data.pixels_per_frame)
     pixels = torch.from_numpy(flat % data.pixels_per_frame)
-    rays = data.rays(rows, pixels, current_poses(state, data))
+    poses = current_poses(state, data)
+    rays = data.rays(rows, pixels, poses)
     rgb_gt, depth_gt, mask_gt = data.targets(rows, pixels)
     out = render_rays(scene.field, rays, scene.occupancy, scene.background.rgb(), scene.settings, offsets)
     mse = photometric_loss(out.rgb, rgb_gt)
@@ -230,6 +244,10 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
         margin = t.line_of_sight_margin_voxels * scene.field.voxel_size
         t_star = t_from_z(depth_gt, rays.dir_z_cam)
         loss = loss + t.line_of_sight_weight * line_of_sight_loss(out.weights, s.t, s.ray_ids, t_star, margin)
+    if state.poses is not None and state.grown and t.gyro_weight > 0:
+        gyro = state.poses.gyro_loss(poses)
+        if gyro is not None:
+            loss = loss + t.gyro_weight * gyro
     state.opt_dense.zero_grad(set_to_none=True)
     loss.backward()
     state.opt_density.step(lr_scale)
@@ -306,10 +324,12 @@ def fit(
     resume_from: dict | None = None,
     show_progress: bool | None = None,
     started_at: float | None = None,
+    observer: Callable[[FittedScene, list], None] | None = None,
 ) -> dict:
     """Fit a field to ``capture``'s training frames; write checkpoints, config and history to
     ``run_dir``; return a summary. ``resume_from`` is a loaded checkpoint to continue from;
-    ``started_at`` (``time.perf_counter()``) is when the user's command started, for the wall time.
+    ``started_at`` (``time.perf_counter()``) is when the user's command started, for the wall time;
+    ``observer(scene, history)`` (e.g. the live viewer) is called every OBSERVE_EVERY_S seconds.
 
     The budget's clock starts after the kernels are compiled (:func:`compile_kernels`, reported as
     ``compile_seconds``), so a first run on an empty kernel cache fits as well as any later one."""
@@ -325,7 +345,7 @@ def fit(
     t = cfg.train
     setup_seconds = time.perf_counter() - fit0 - compile_seconds
     start = time.perf_counter() - state.seconds
-    last_save = time.perf_counter()
+    last_save = last_observed = time.perf_counter()
     writer = BackgroundCheckpointer(run_dir)
     # A progress bar on a terminal; elsewhere (logs, CI) one status line every LOG_EVERY_S seconds.
     use_bar = show_progress is True or (show_progress is None and sys.stderr.isatty())
@@ -352,6 +372,9 @@ def fit(
                 if log_lines and now - last_log >= LOG_EVERY_S:
                     print(f"train {100 * min(prog, 1.0):5.1f}% {state.seconds:7.1f} s  {status}", file=sys.stderr, flush=True)
                     last_log = now
+            if observer is not None and time.perf_counter() - last_observed >= OBSERVE_EVERY_S:
+                observer(state.scene, state.history)
+                last_observed = time.perf_counter()
             if time.perf_counter() - last_save >= t.checkpoint_every_s and writer.save(state_dict(state, cfg)):
                 last_save = time.perf_counter()
     except KeyboardInterrupt:
@@ -367,11 +390,13 @@ def fit(
     if state.grown < len(t.grow_at):
         state.notes.append(f"the budget ended after {state.grown} of {len(t.grow_at)} growths ({state.it} iterations): "
                            "a larger budget would fit better")
+    if observer is not None:
+        observer(state.scene, state.history)
     health = collapse_check(state, data)
     if health["collapsed"]:
         state.notes.append("the field collapsed: " + "; ".join(health["reasons"]))
     if state.poses is not None:
-        np.save(run_dir / "refined_poses.npy", state.poses.refined())  # TODO(lead): refined_transforms.json
+        write_refined_transforms(capture, cfg, state.poses.refined(), run_dir / "refined_transforms.json")
     summary = {
         "iterations": state.it,
         "train_seconds": round(state.seconds, 2),
@@ -391,6 +416,21 @@ def fit(
     (run_dir / "history.json").write_text(json.dumps(state.history))
     _plot_history(state.history, run_dir / "loss.png")
     return summary
+
+
+def write_refined_transforms(capture: Capture, cfg: RunConfig, refined: np.ndarray, path: Path) -> None:
+    """``RUN/refined_transforms.json``: the capture with the refined training poses (other frames
+    keep their given poses), in the nerfstudio format ``voxfuse track`` writes. A capture given in
+    memory (no folder) gets the poses alone, as ``refined_poses.npy``."""
+    poses = capture.world_from_cam.copy()
+    poses[capture.splits["train"]] = refined
+    if not cfg.capture:
+        np.save(path.with_name("refined_poses.npy"), poses)
+        return
+    fmt = cfg.format or detect_format(Path(cfg.capture))
+    extra = {"background": capture.background.tolist()} if capture.background is not None else {}
+    extra["poses"] = "voxfuse train --refine-poses: training frames refined, other frames as given"
+    write_posed_transforms(path, capture, source_files(Path(cfg.capture), fmt, capture), poses, cfg.downscale, extra=extra)
 
 
 def _plot_history(history: list, path: Path) -> None:

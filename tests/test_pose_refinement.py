@@ -1,0 +1,146 @@
+import dataclasses
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from voxfuse.training import trainer
+from voxfuse.training.config import preset
+from voxfuse.training.pose_refinement import GyroPrior, PoseCorrections, gauge_basis, gyro_rotation_loss, so3_exp, so3_log
+
+
+def test_so3_exp_matches_scipy_and_log_inverts_it():
+    w = torch.tensor([[0.0, 0.0, np.pi / 2], [0.3, -0.2, 0.1], [1e-9, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    rot = so3_exp(w)
+    torch.testing.assert_close(rot, torch.from_numpy(Rotation.from_rotvec(w.numpy()).as_matrix()))
+    torch.testing.assert_close(rot[0] @ torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0.0, 1, 0], dtype=torch.float64))
+    torch.testing.assert_close(so3_log(rot[:2]), w[:2])
+
+
+def test_so3_exp_gradcheck_including_zero():
+    w = torch.tensor([[0.3, -0.2, 0.1], [0.0, 0.0, 0.0]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(so3_exp, (w,))
+
+
+def _poses(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    p = np.tile(np.eye(4), (n, 1, 1))
+    p[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.5, (n, 3))).as_matrix()
+    p[:, :3, 3] = rng.normal(0, 2.0, (n, 3))
+    return p
+
+
+def test_gauge_projection_removes_a_rigid_motion_and_keeps_the_rest():
+    poses = _poses()
+    centres = poses[:, :3, 3]
+    g = gauge_basis(centres)
+    np.testing.assert_allclose(g @ g.T, np.eye(6), atol=1e-12)
+    # a small rotation of every camera about the centroid plus a shift: entirely gauge
+    w, v = np.array([0.01, -0.02, 0.005]), np.array([0.1, 0.0, -0.05])
+    rigid = np.concatenate([np.tile(w, (6, 1)), np.cross(w, centres - centres.mean(0)) + v], 1).reshape(-1)
+    np.testing.assert_allclose(rigid - g.T @ (g @ rigid), 0.0, atol=1e-12)
+    # a correction of one frame alone is mostly kept
+    single = np.zeros((6, 6))
+    single[2] = [0.01, 0, 0, 0.02, 0, 0]
+    kept = single.reshape(-1) - g.T @ (g @ single.reshape(-1))
+    assert np.linalg.norm(kept) > 0.8 * np.linalg.norm(single)
+
+
+def test_corrections_start_at_the_given_poses_and_step_projects_the_gauge():
+    poses = _poses()
+    corr = PoseCorrections(poses, lr=0.01)
+    torch.testing.assert_close(corr.poses().double(), torch.from_numpy(poses), atol=1e-6, rtol=0)
+    loss = (corr.poses()[:, :3, 3] ** 2).sum()  # pulls every camera towards the origin: partly a rigid shift
+    loss.backward()
+    corr.step(1.0)
+    g = torch.from_numpy(gauge_basis(poses[:, :3, 3]).astype(np.float32))
+    torch.testing.assert_close(g @ corr.xi.detach().reshape(-1), torch.zeros(6), atol=1e-6, rtol=0)
+
+
+def test_gyro_loss_is_zero_for_matching_rotations():
+    poses = torch.from_numpy(_poses()).float()
+    pairs = torch.tensor([[0, 1], [1, 2]])
+    rel = poses[pairs[:, 0], :3, :3].transpose(1, 2) @ poses[pairs[:, 1], :3, :3]
+    assert float(gyro_rotation_loss(poses, pairs, rel)) < 1e-8
+    rel_off = rel @ so3_exp(torch.tensor([[0.0, 0.0, 0.1]] * 2))
+    torch.testing.assert_close(gyro_rotation_loss(poses, pairs, rel_off), torch.tensor(0.01), rtol=1e-3, atol=1e-5)
+
+
+def _perturbed(capture, deg, dist, seed=0):
+    rng = np.random.default_rng(seed)
+    out = capture.world_from_cam.copy()
+    for i in capture.splits["train"]:
+        axis = rng.normal(size=3)
+        out[i, :3, :3] = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix() @ out[i, :3, :3]
+        step = rng.normal(size=3)
+        out[i, :3, 3] += dist * step / np.linalg.norm(step)
+    return dataclasses.replace(capture, world_from_cam=out)
+
+
+def _rotation_errors_deg(a, b):
+    rel = np.einsum("nji,njk->nik", a[:, :3, :3], b[:, :3, :3])
+    return np.degrees(np.linalg.norm(Rotation.from_matrix(rel).as_rotvec(), axis=1))
+
+
+def test_refinement_recovers_a_small_perturbation(tmp_path, tiny_capture):
+    noisy = _perturbed(tiny_capture, deg=2.0, dist=0.04)
+    train = tiny_capture.splits["train"]
+    before = _rotation_errors_deg(noisy.world_from_cam[train], tiny_capture.world_from_cam[train])
+    cfg = preset("tiny")
+    cfg.train = dataclasses.replace(cfg.train, iters=600, checkpoint_every_s=1e9, refine_poses=True, lr_poses=3e-3)
+    trainer.fit(noisy, cfg, tmp_path / "run", show_progress=False)
+    refined = np.load(tmp_path / "run" / "refined_poses.npy")[train]  # (an in-memory capture: no folder to name)
+    after = _rotation_errors_deg(refined, tiny_capture.world_from_cam[train])
+    # measured: mean rotation error 2.0 -> ... deg
+    assert after.mean() < 0.5 * before.mean(), (before.mean(), after.mean())
+    t_before = np.linalg.norm(noisy.world_from_cam[train, :3, 3] - tiny_capture.world_from_cam[train, :3, 3], axis=1)
+    t_after = np.linalg.norm(refined[:, :3, 3] - tiny_capture.world_from_cam[train, :3, 3], axis=1)
+    assert t_after.mean() < 0.7 * t_before.mean(), (t_before.mean(), t_after.mean())
+
+
+def test_cli_writes_refined_transforms_that_load_back(tmp_path, nerfstudio_dir):
+    from voxfuse.cli.main import main
+    from voxfuse.io import load_capture
+
+    run = tmp_path / "run"
+    assert main(["train", str(nerfstudio_dir), "--out", str(run), "--preset", "tiny", "--iters", "150", "--refine-poses", "--quiet"]) == 0
+    given = load_capture(nerfstudio_dir)
+    refined = load_capture(run / "refined_transforms.json")
+    assert refined.n_frames == given.n_frames
+    np.testing.assert_array_equal(refined.splits["test"], given.splits["test"])
+    test = given.splits["test"]
+    np.testing.assert_allclose(refined.world_from_cam[test], given.world_from_cam[test], atol=1e-9)  # held out: as given
+    np.testing.assert_allclose(refined.images, given.images)
+
+
+def _imu_capture():
+    """Frames at 10 Hz on a handheld path with the exact 200 Hz IMU of a rig-mounted sensor."""
+    from voxfuse.sim.simulate import default_imu_from_cam
+    from voxfuse.sim.trajectory import Attached, Trajectory, imu_readings
+    from voxfuse.types import Capture, ImuSamples
+
+    traj = Trajectory("handheld", 4.0, np.zeros(3), 1.5, 0.5, np.array([0.0, 1.0, 0.0]), seed=3)
+    imu_from_cam = default_imu_from_cam()
+    imu_path = Attached(traj, np.linalg.inv(imu_from_cam))
+    g = np.array([0.0, -9.81, 0.0])
+    t_imu = np.arange(0, 2.0 + 1e-9, 1 / 200)
+    gyro, accel = imu_readings(imu_path, t_imu, g)
+    t_frames = np.arange(0.1, 1.9, 0.1)
+    n = len(t_frames)
+    return Capture(np.zeros((n, 4, 4, 3), np.float32), np.tile([4.0, 4.0, 2.0, 2.0], (n, 1)), traj.world_from_body(t_frames),
+                   timestamps=t_frames, splits={"train": np.arange(n), "test": np.arange(1)},
+                   imu=ImuSamples(t_imu, accel, gyro), imu_from_cam=imu_from_cam, gravity_world=g)
+
+
+def test_gyro_prior_agrees_with_the_true_poses_and_sees_a_rotated_frame():
+    cap = _imu_capture()
+    prior = GyroPrior.from_capture(cap, cap.splits["train"])
+    poses = torch.from_numpy(cap.world_from_cam).float()
+    bias = torch.zeros(3)
+    assert float(prior.loss(poses, bias)) < 1e-8
+    bad = poses.clone()
+    bad[5, :3, :3] = so3_exp(torch.tensor([[0.0, 0.01, 0.0]]))[0] @ bad[5, :3, :3]  # 0.57 deg
+    # frame 5 appears in two pairs: loss = 2 * 0.01^2 / (n - 1) pairs
+    torch.testing.assert_close(prior.loss(bad, bias), torch.tensor(2e-4 / (cap.n_frames - 1)), rtol=0.05, atol=1e-8)
+    # a camera-frame gyro bias b shifts every pair by about b dt
+    assert float(prior.loss(poses, torch.tensor([0.0, 0.0, 0.05]))) > 0.5 * (0.05 * 0.1) ** 2
