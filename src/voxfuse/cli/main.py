@@ -8,12 +8,14 @@ import sys
 from ..errors import VoxfuseError
 from . import dataset, demo, eval_geometry, evaluate, export, render, simulate, train, tsdf, view
 from . import eval_trajectory, simulate_imu
+from . import prior
 from . import stream
 
 COMMANDS = {
     "train": train, "eval": evaluate, "render": render, "demo": demo, "simulate": simulate, "dataset": dataset,
     "export": export, "eval-geometry": eval_geometry, "tsdf": tsdf, "view": view,
     "simulate-imu": simulate_imu, "eval-trajectory": eval_trajectory,
+    "prior": prior,
     "stream": stream,
 }
 

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -82,6 +83,24 @@ class VoxelField:
         density = torch.zeros(*shape, 1)
         features = torch.zeros(*shape, cfg.n_features)
         return cls(cfg, lo, hi, density, features, make_decoder(cfg, gen))
+
+    @classmethod
+    def from_grids(cls, cfg: GridConfig, lo, voxel_size: float, density: torch.Tensor, features: torch.Tensor,
+                   mlp: nn.Module, density_unit: float | None = None) -> "VoxelField":
+        """A field starting from given grids (e.g. the learned prior's prediction): raw density
+        ``[X, Y, Z, 1]`` (before the shift and softplus) and features ``[X, Y, Z, n_features]`` on the
+        vertices ``lo + (i, j, k) * voxel_size``; copied to contiguous CPU float32 without gradients.
+        ``density_unit`` defaults to ``voxel_size``; the decoder is copied (the fit then owns its own)."""
+        density = density.detach().to("cpu", torch.float32).contiguous().clone()
+        features = features.detach().to("cpu", torch.float32).contiguous().clone()
+        if density.ndim != 4 or density.shape[-1] != 1 or features.shape[:3] != density.shape[:3]:
+            raise ValueError(f"grids must be [X, Y, Z, 1] and [X, Y, Z, C] on the same vertices, got "
+                             f"{tuple(density.shape)} and {tuple(features.shape)}")
+        if features.shape[-1] != cfg.n_features:
+            raise ValueError(f"the feature grid has {features.shape[-1]} channels but the config says {cfg.n_features}")
+        lo = np.asarray(lo, np.float64)
+        hi = lo + float(voxel_size) * (np.array(density.shape[:3]) - 1)
+        return cls(cfg, lo, hi, density, features, copy.deepcopy(mlp).cpu(), density_unit or float(voxel_size))
 
     def seed_density(self, points: np.ndarray, alpha: float) -> int:
         """Raise the density at the 8 vertices around each world point so that one sample step there

@@ -1,0 +1,100 @@
+"""The prior network: EfficientNet-Lite0 features of the input views, lifted into a cube of
+vertices (:mod:`voxfuse.encoders.lifting`), refined by a small 3D U-Net into the raw density and
+feature grids of a :class:`~voxfuse.fields.voxel_field.VoxelField`, plus the field's colour decoder
+(shared by all objects and trained with the network).
+
+Shapes for the default config (grid 32, 3 scales of 16 channels): the lifted volume has
+``2 (3 * 16 + 3 + 3) + 1 = 109`` channels on 32^3 vertices; the U-Net projects them pointwise to 24
+channels at 32^3, convolves at 16^3 (48) and 8^3 (64) and ends with pointwise layers at 32^3 that
+see the upsampled context and the projected input (fine detail, such as the measured surface,
+needs no downsampling); it outputs ``1 + n_features`` channels per vertex.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..encoders.efficientnet import EfficientNetFeatures
+from ..encoders.lifting import Views, lift_views
+from ..fields.voxel_field import make_decoder
+from .config import PriorConfig
+from .render import GridField, density_shift
+
+
+def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
+    """3x3x3 convolution, GroupNorm (per object: no batch statistics), LeakyReLU."""
+    groups = math.gcd(4, c_out)
+    return nn.Sequential(nn.Conv3d(c_in, c_out, 3, stride, 1), nn.GroupNorm(groups, c_out), nn.LeakyReLU(0.1))
+
+
+class VolumeNet(nn.Module):
+    """A three-level 3D U-Net ``[B, c_in, X, Y, Z] -> [B, c_out, X, Y, Z]`` whose 3x3x3 convolutions
+    run at 1/2 and 1/4 resolution; at full resolution only pointwise layers (the lifted evidence
+    is already local there; 3x3x3 convolutions at 32^3 were the most expensive part on a CPU)."""
+
+    def __init__(self, c_in: int, width: int, c_out: int):
+        super().__init__()
+        w1, w2, w3 = width, 2 * width, (8 * width) // 3
+        self.inp = nn.Sequential(nn.Conv3d(c_in, w1, 1), nn.LeakyReLU(0.1))
+        self.down1 = _block(w1, w2, 2)
+        self.enc2 = _block(w2, w2)
+        self.down2 = _block(w2, w3, 2)
+        self.enc3 = _block(w3, w3)
+        self.up2 = _block(w3 + w2, w2)
+        self.head = nn.Sequential(nn.Conv3d(w2 + w1, 2 * w1, 1), nn.LeakyReLU(0.1), nn.Conv3d(2 * w1, c_out, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h1 = self.inp(x)
+        h2 = self.enc2(self.down1(h1))
+        h3 = self.enc3(self.down2(h2))
+        up = F.interpolate(h3, size=h2.shape[2:], mode="trilinear", align_corners=False)
+        u2 = self.up2(torch.cat([up, h2], 1))
+        up = F.interpolate(u2, size=h1.shape[2:], mode="trilinear", align_corners=False)
+        return self.head(torch.cat([up, h1], 1))
+
+
+def initial_density_bias(cfg: PriorConfig) -> float:
+    """Raw density ``D`` whose step opacity is ``init_alpha``: ``softplus(D + b) * step_ratio =
+    -log(1 - init_alpha)`` (density unit = the prior's voxel). Example: ``init_alpha = 0.02``,
+    ``step_ratio = 0.5``, ``alpha_init = 1e-4`` give ``D = log(expm1(0.0404)) + 8.517 = 5.31``."""
+    s = -math.log(1.0 - cfg.init_alpha) / cfg.field.step_ratio
+    return math.log(math.expm1(s)) - density_shift(cfg.field)
+
+
+class PriorNet(nn.Module):
+    """Views -> (raw density ``[X, Y, Z, 1]``, features ``[X, Y, Z, n_features]``) on a given cube."""
+
+    def __init__(self, cfg: PriorConfig, seed: int = 0):
+        super().__init__()
+        self.cfg = cfg
+        with torch.random.fork_rng(devices=[]):  # seeded initialisation, global RNG left as it was
+            torch.manual_seed(seed)
+            self.encoder = EfficientNetFeatures(cfg.pretrained, cfg.frozen, cfg.strides)
+            self.reduce = nn.ModuleList(nn.Conv2d(c, cfg.feature_channels, 1) for c in self.encoder.channels)
+            c_view = len(cfg.strides) * cfg.feature_channels + 3 + 3
+            self.volume = VolumeNet(2 * c_view + 1, cfg.width, 1 + cfg.field.n_features)
+            last = self.volume.head[-1]
+            nn.init.normal_(last.weight, std=1e-3)
+        nn.init.zeros_(last.bias)
+        with torch.no_grad():
+            last.bias[0] = initial_density_bias(cfg)
+        self.decoder = make_decoder(cfg.field, torch.Generator().manual_seed(seed))
+
+    def forward(self, views: Views, lo, voxel_size: float, use_depth: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        n = self.cfg.grid
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.frozen):
+            encoded = self.encoder(views.images)
+        maps = [r(m) for r, m in zip(self.reduce, encoded)]
+        vol = lift_views(maps, views, lo, voxel_size, (n, n, n), self.cfg.truncation_voxels * voxel_size, use_depth)
+        grid = self.volume(vol[None])[0].permute(1, 2, 3, 0)
+        return grid[..., :1], grid[..., 1:]
+
+    def grid_field(self, views: Views, lo, voxel_size: float, use_depth: bool = True) -> GridField:
+        """The prediction as a differentiable :class:`GridField` (density unit = the prior's voxel)."""
+        density, features = self(views, lo, voxel_size, use_depth)
+        return GridField(density, features, np.asarray(lo, np.float64), voxel_size, voxel_size, self.decoder, self.cfg.field)
