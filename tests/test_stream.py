@@ -253,7 +253,7 @@ SUMMARY_KEYS = ("frames", "frames_late", "tracking_latency_p95_s", "keyframes", 
 def test_a_short_stream_ends_as_a_run_that_eval_accepts(tmp_path, nerfstudio_dir, capsys):
     run = tmp_path / "run"
     args = ["stream", str(nerfstudio_dir), "--out", str(run), "--rate", "max", "--preset", "tiny", "--finish-seconds", "1",
-            "--keyframe-translation", "0.5", "--quiet"]
+            "--keyframe-translation", "0.5", "--mapping-nice", "0", "--quiet"]
     assert main(args) == 0
     summary = json.loads((run / "stream_summary.json").read_text())
     for key in SUMMARY_KEYS:
@@ -272,7 +272,7 @@ def test_a_stream_names_and_skips_a_frame_that_fails_to_load(tmp_path, nerfstudi
     (nerfstudio_dir / "images" / "frame_0006.depth.png").unlink()
     run = tmp_path / "run"
     assert main(["stream", str(nerfstudio_dir), "--out", str(run), "--rate", "max", "--preset", "tiny",
-                 "--finish-seconds", "0", "--quiet"]) == 0
+                 "--finish-seconds", "0", "--mapping-nice", "0", "--quiet"]) == 0
     assert "frame_0006.depth.png: file not found" in capsys.readouterr().err
     summary = json.loads((run / "stream_summary.json").read_text())
     assert summary["frames_failed"] == 1 and summary["frames"] == 23
@@ -321,3 +321,4 @@ def test_ctrl_c_saves_the_map_so_far_as_a_valid_run(tmp_path, nerfstudio_dir):
     assert summary["interrupted"] is True and summary["keyframes"] >= 1
     scene, cfg, _ = load_run(tmp_path / "run")
     assert cfg.capture == "" and scene.field.shape == tuple(summary["grid_shape"])
+

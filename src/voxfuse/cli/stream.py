@@ -48,6 +48,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--poses", choices=["gt", "track"], default="gt",
                    help="gt: use the capture's own poses (default); track: estimate each frame's pose as it arrives")
     p.add_argument("--no-imu", action="store_true", help="do not replay the capture's IMU samples")
+    p.add_argument("--max-frames", type=int, metavar="N", help="stream only the first N frames")
     p.add_argument("--finish-seconds", type=float, default=s.finish_seconds, metavar="S",
                    help=f"refine the map over all keyframes for S seconds after the last frame (default {s.finish_seconds:g}; 0 = off)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="named field/fit configuration")
@@ -64,6 +65,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--replay", type=int, default=m.replay, metavar="K",
                    help=f"older keyframes revisited in every mapping round (default {m.replay})")
     p.add_argument("--threads", type=int, metavar="N", help="threads for mapping's torch and numba kernels (default: as set)")
+    p.add_argument("--mapping-nice", type=int, default=10, metavar="N",
+                   help="run mapping N steps nicer than tracking, so that on a busy CPU tracking keeps up and mapping "
+                   "gets what is left (default 10; 0 = same priority)")
     p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed")
     p.add_argument("--view", action="store_true", help="serve a live web viewer of the map while it is built")
     p.add_argument("--port", type=int, default=8080, metavar="P", help="viewer port (default 8080; 0 = any free port)")
@@ -101,7 +105,8 @@ def run(args) -> int:
     if args.view and not 0 <= args.port <= 65535:
         raise VoxfuseError(f"--port {args.port}: not a TCP port (0-65535)")
     rate = parse_rate(args.rate)
-    source = CaptureReplay(args.capture, args.format, args.downscale, rate, args.fps, use_imu=not args.no_imu)
+    source = CaptureReplay(args.capture, args.format, args.downscale, rate, args.fps, use_imu=not args.no_imu,
+                           max_frames=args.max_frames)
     cfg = preset(args.preset)
     train = {"seed": args.seed}
     if args.batch_rays is not None:
@@ -110,12 +115,13 @@ def run(args) -> int:
     cfg.capture, cfg.format, cfg.downscale = str(args.capture.resolve()), source.index.fmt, args.downscale
     tracker = _tracker(args, source)
     ix = source.index
-    print(f"stream: {source.description}, {ix.n_frames} frames {ix.width}x{ix.height} at "
+    print(f"stream: {source.description}, {source.n_frames} frames {ix.width}x{ix.height} at "
           f"{1 / source.frame_interval:.1f} Hz ({source.time_source}), rate {args.rate}, "
           f"IMU: {'yes' if source.imu is not None else 'no'}, poses: {tracker.description}", file=sys.stderr, flush=True)
     kcfg = KeyframeConfig(args.keyframe_translation, args.keyframe_rotation, args.keyframe_overlap)
     mcfg = dataclasses.replace(MapperConfig(), window=args.window, replay=args.replay)
-    scfg = dataclasses.replace(StreamConfig(), finish_seconds=args.finish_seconds, torch_threads=args.threads)
+    scfg = dataclasses.replace(StreamConfig(), finish_seconds=args.finish_seconds, torch_threads=args.threads,
+                               mapping_nice=args.mapping_nice)
     bbox = np.asarray(args.bbox, np.float64).reshape(2, 3) if args.bbox else None
     t0 = time.perf_counter()
     try:

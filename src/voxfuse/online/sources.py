@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import VoxfuseError
 from .capture_index import CaptureIndex, index_capture
 
-#: IMU samples earlier than this before the first frame are not replayed (a live sensor has no past).
+#: IMU samples earlier than this before the first frame (or later after the last) are not replayed.
 IMU_LEAD_S = 1.0
 
 
@@ -189,16 +189,21 @@ class CaptureReplay:
     ``capture``: folder (or transforms.json); ``fmt``/``downscale`` as for ``voxfuse train``;
     ``rate``: factor of real time or None (as fast as consumed); ``fps``: frame rate for captures
     without timestamps; ``use_imu``: replay the capture's IMU samples; ``clock``: :class:`WallClock`
-    by default, :class:`FakeClock` in tests.
+    by default, :class:`FakeClock` in tests; ``max_frames``: replay only the first frames (and the
+    IMU up to ``IMU_LEAD_S`` after the last of them).
     """
 
     def __init__(self, capture: Path, fmt: str | None = None, downscale: int = 1, rate: float | None = 1.0,
                  fps: float | None = None, use_imu: bool = True, clock: Clock | None = None,
-                 index: CaptureIndex | None = None):
+                 index: CaptureIndex | None = None, max_frames: int | None = None):
         self.index = index or index_capture(Path(capture), fmt, downscale)
         self.rate = rate
         self.clock = clock or WallClock()
         self.times, self.time_source = frame_timestamps(self.index, fps, rate)
+        if max_frames is not None:
+            if max_frames < 1:
+                raise VoxfuseError(f"--max-frames {max_frames}: expected at least 1 frame")
+            self.times = self.times[:max_frames]
         self.imu = self.index.imu if use_imu else None
         self.imu_warning = check_imu_overlap(self.index, self.times) if use_imu else None
         steps = np.diff(self.times)
@@ -211,7 +216,7 @@ class CaptureReplay:
 
     @property
     def n_frames(self) -> int:
-        return self.index.n_frames
+        return len(self.times)
 
     def close(self) -> None:
         self._closed = True
@@ -221,8 +226,8 @@ class CaptureReplay:
         sample before a frame of the same timestamp (it was measured up to that instant)."""
         events = [(float(t), 1, k) for k, t in enumerate(self.times)]
         if self.imu is not None:
-            start = float(self.times[0]) - IMU_LEAD_S
-            events += [(float(t), 0, j) for j, t in enumerate(self.imu.timestamps) if t >= start]
+            start, end = float(self.times[0]) - IMU_LEAD_S, float(self.times[-1]) + IMU_LEAD_S
+            events += [(float(t), 0, j) for j, t in enumerate(self.imu.timestamps) if start <= t <= end]
         heapq.heapify(events)
         return [heapq.heappop(events) for _ in range(len(events))]
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import queue
 import resource
 import sys
@@ -64,6 +65,9 @@ class GivenPoses:
     def add_imu(self, reading: ImuReading) -> None:
         pass
 
+    def ready(self, frame: Frame) -> bool:
+        return True
+
     def track(self, frame: Frame) -> TrackedPose:
         if frame.world_from_cam is None:
             raise VoxfuseError(f"frame {frame.name}: the source gives no pose; track the frames instead of --poses gt")
@@ -76,6 +80,9 @@ class StreamConfig:
     checkpoint_every_s: float = 10.0
     viewer_every_s: float = 1.0
     torch_threads: int | None = None  # mapping's torch/numba threads (None: leave as they are)
+    # Mapping's threads run this much nicer than tracking (Linux thread priorities), so that on a
+    # busy CPU tracking keeps up and mapping takes what is left; 0 = same priority.
+    mapping_nice: int = 0
 
 
 @dataclass
@@ -108,6 +115,7 @@ class _Shared:
     poses: list = field(default_factory=list)  # (timestamp, world_from_cam) of every posed frame
     errors: list = field(default_factory=list)
     stop: threading.Event = field(default_factory=threading.Event)
+    go: threading.Event = field(default_factory=threading.Event)  # mapping is ready: start pulling frames
     tracking_done: threading.Event = field(default_factory=threading.Event)
     last_frame_tracked_at: float | None = None
 
@@ -149,18 +157,33 @@ class _Tracking:
             yield event
 
     def run(self) -> None:
+        """Track every frame; a frame the tracker is not ready for (it waits for the IMU sample at
+        or after its timestamp) is held until it is, or until the next frame or the end comes."""
         sh = self.shared
+        pending = None
         try:
+            sh.go.wait()
             for event in self.events():
                 if sh.stop.is_set():
                     break
                 if isinstance(event, ImuReading):
                     self.tracker.add_imu(event)
-                elif isinstance(event, FrameFailed):
+                    if pending is not None and self.tracker.ready(pending):
+                        self._frame(pending)
+                        pending = None
+                    continue
+                if pending is not None:
+                    self._frame(pending)
+                    pending = None
+                if isinstance(event, FrameFailed):
                     self.log.warn(f"frame {event.name} skipped: {event.reason}")
                     sh.frames.append(FrameLog(event.index, event.name, event.timestamp, None, "failed", reason=event.reason))
-                else:
+                elif self.tracker.ready(event):
                     self._frame(event)
+                else:
+                    pending = event
+            if pending is not None and not sh.stop.is_set():
+                self._frame(pending)
         except BaseException as exc:
             sh.errors.append(exc)
         finally:
@@ -220,6 +243,24 @@ class StreamLog:
             print(text, file=sys.stderr, flush=True)
 
 
+def lower_thread_priority(nice: int):
+    """Make the calling thread (and the threads it starts from now on) ``nice`` steps nicer;
+    returns a function that restores its priority (where the system allows raising it again)."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return lambda: None
+    tid = threading.get_native_id()
+    before = os.getpriority(os.PRIO_PROCESS, tid)
+    os.setpriority(os.PRIO_PROCESS, tid, min(19, before + nice))
+
+    def restore() -> None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, before)
+        except PermissionError:  # unprivileged: a thread cannot raise its priority back
+            pass
+
+    return restore
+
+
 def _set_threads(n: int | None) -> None:
     if n is None:
         return
@@ -254,21 +295,26 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
     index = getattr(source, "index", None)
     has_depth = index.has_depth if index is not None else True
     has_mask = index.has_masks if index is not None else False
+    interval = source.frame_interval / (source.rate or 1.0)
+    shared = _Shared()
+    tracking = _Tracking(source, tracker, KeyframeSelector(kcfg), shared, clock, interval, log)
+    # Tracking (and the sensor thread it starts) is created before mapping lowers its own priority,
+    # so it keeps the normal one; mapping's kernel thread pools, started by the compilation below,
+    # inherit the lower one.
+    thread = threading.Thread(target=tracking.run, name="voxfuse-tracking", daemon=True)
+    thread.start()
+    restore_priority = lower_thread_priority(scfg.mapping_nice)
     compile_seconds = compile_kernels(warmup_capture(has_depth, has_mask), cfg)
     _set_threads(scfg.torch_threads)
     mapper = Mapper(cfg, mcfg, source.height, source.width, has_depth, has_mask,
                     None if index is None else index.background, bbox)
-    interval = source.frame_interval / (source.rate or 1.0)
-    shared = _Shared()
-    tracking = _Tracking(source, tracker, KeyframeSelector(kcfg), shared, clock, interval, log)
-    thread = threading.Thread(target=tracking.run, name="voxfuse-tracking", daemon=True)
     switch = sys.getswitchinterval()
     sys.setswitchinterval(0.001)  # hand the GIL to tracking quickly between mapping's Python steps
     stream_t0 = time.perf_counter()
     loop = _MappingLoop(mapper, shared, cfg, scfg, run_dir, log, viewer_factory)
     interrupted = False
     try:
-        thread.start()
+        shared.go.set()
         loop.run_stream()
         stream_seconds = time.perf_counter() - stream_t0
         if not shared.errors:
@@ -282,8 +328,10 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
     finally:
         sys.setswitchinterval(switch)
         shared.stop.set()
+        shared.go.set()
         thread.join(timeout=5)
         loop.close()
+        restore_priority()
     if shared.errors and not interrupted:
         raise shared.errors[0]
     summary = _summary(shared, mapper, loop, source, tracker, interval, compile_seconds, stream_seconds,
@@ -441,7 +489,7 @@ def _summary(shared: _Shared, mapper: Mapper, loop: _MappingLoop, source, tracke
         "keyframe_memory_mb": round(mapper.store.nbytes() / 2**20, 1),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "interrupted": interrupted,
-        "warnings": list(log.warnings) + ([] if st is None else list(st.notes)),
+        "warnings": list(log.warnings) + list(getattr(tracker, "notes", [])) + ([] if st is None else list(st.notes)),
     }
 
 

@@ -1,0 +1,108 @@
+"""Streaming reconstruction (`voxfuse stream`), issue 9's targets.
+
+1. 7-Scenes redkitchen, 160x120 (--downscale 4), the 300 frames at --fps 15, `--rate 1`, with
+   `--poses gt` and `--poses track`: keeps up? (frames_late, p95 tracking latency), then the map's
+   held-out PSNR (target >= 22 dB) and depth MAE (target <= 4 cm) from `voxfuse eval`.
+2. A simulated handheld chair with IMU (30 Hz, 300 views = 10 s, Kinect depth noise, EuRoC IMU
+   noise): `stream --rate 1` against the offline fit of the same frames for the same wall time
+   (`voxfuse train --max-seconds`), F-score@1 % from `voxfuse eval-geometry` (target: within 0.05).
+3. Memory: peak RSS of a stream of 300 frames against 100 frames of redkitchen (target <= 1.5x).
+
+Every timing depends on what else the CPU runs: the script records the load average next to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+from pathlib import Path
+
+from _common import SHARED_DATA, machine, require, run_measured, write_json
+
+CHAIR = "03001627/341c9b0583d31770492d9da2668ec34c/models/model_normalized.obj"
+STREAM_KEYS = ("frames", "frames_late", "tracking_latency_p95_s", "tracking_latency_mean_s", "keyframes",
+               "mapping_iterations", "mapping_iterations_while_streaming", "stream_seconds", "finish_seconds",
+               "wall_seconds", "frames_failed", "status_counts", "grid_shape", "keyframe_memory_mb")
+
+
+def load_average() -> list[float]:
+    return [round(v, 2) for v in os.getloadavg()]
+
+
+def stream(capture: Path, run: Path, extra: list[str]) -> dict:
+    shutil.rmtree(run, ignore_errors=True)
+    before = load_average()
+    measured = run_measured(["stream", str(capture), "--out", str(run), "--quiet"] + extra)
+    summary = json.loads((run / "stream_summary.json").read_text())
+    return {**{k: summary.get(k) for k in STREAM_KEYS}, "peak_rss_mb": measured["peak_rss_mb"],
+            "load_average_before": before, "load_average_after": load_average()}
+
+
+def redkitchen(out: Path, poses: str, finish: float) -> dict:
+    data = require(SHARED_DATA / "rgbd_7scenes_redkitchen")
+    run = out / f"stream_redkitchen_{poses}"
+    row = stream(data, run, ["--downscale", "4", "--fps", "15", "--rate", "1", "--poses", poses,
+                             "--finish-seconds", str(finish)])
+    run_measured(["eval", str(run)])
+    m = json.loads((run / "metrics.json").read_text())
+    row.update(psnr=round(m["psnr"], 3), depth_mae_m=round(m["depth_mae_m"], 4), n_test_images=m["n_images"])
+    return row
+
+
+def chair(out: Path, poses: str, finish: float) -> dict:
+    mesh = SHARED_DATA / "shapenet_chairs" / CHAIR
+    cap = out / "stream_chair_capture"
+    if not (cap / "transforms.json").is_file():
+        run_measured(["simulate", str(mesh), "--out", str(cap), "--trajectory", "handheld", "--fps", "30", "--views", "300",
+                      "--depth-noise", "kinect", "--imu-noise", "euroc", "--seed", "0"])
+    run = out / f"stream_chair_{poses}"
+    row = stream(cap, run, ["--rate", "1", "--poses", poses, "--finish-seconds", str(finish)])
+    run_measured(["eval-geometry", str(run), "--gt", str(cap)])
+    g = json.loads((run / "geometry.json").read_text())
+    offline = out / "stream_chair_offline"
+    shutil.rmtree(offline, ignore_errors=True)
+    budget = row["stream_seconds"] + row["finish_seconds"]  # the same wall time as the stream's mapping
+    run_measured(["train", str(cap), "--out", str(offline), "--max-seconds", f"{budget:.1f}", "--quiet"])
+    run_measured(["eval-geometry", str(offline), "--gt", str(cap)])
+    o = json.loads((offline / "geometry.json").read_text())
+    row.update(fscore=round(g["fscore"], 4), chamfer_l1=round(g["chamfer_l1"], 5), offline_seconds=round(budget, 1),
+               offline_fscore=round(o["fscore"], 4), offline_chamfer_l1=round(o["chamfer_l1"], 5),
+               fscore_gap=round(o["fscore"] - g["fscore"], 4))
+    return row
+
+
+def memory(out: Path, finish: float) -> dict:
+    data = require(SHARED_DATA / "rgbd_7scenes_redkitchen")
+    rows = {}
+    for n in (100, 300):
+        rows[n] = stream(data, out / f"stream_memory_{n}", ["--downscale", "4", "--fps", "15", "--rate", "1",
+                                                            "--max-frames", str(n), "--finish-seconds", str(finish)])
+    return {"frames_100": rows[100], "frames_300": rows[300],
+            "rss_ratio_300_over_100": round(rows[300]["peak_rss_mb"] / rows[100]["peak_rss_mb"], 3)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--out", type=Path, default=Path("bench_output"))
+    p.add_argument("--finish", type=float, default=30.0, help="--finish-seconds of every stream")
+    p.add_argument("--parts", nargs="+", default=["redkitchen", "chair", "memory"], choices=["redkitchen", "chair", "memory"])
+    p.add_argument("--poses", nargs="+", default=["gt", "track"], choices=["gt", "track"])
+    args = p.parse_args()
+    result = {}
+    for poses in args.poses:
+        if "redkitchen" in args.parts:
+            result[f"redkitchen_{poses}"] = redkitchen(args.out, poses, args.finish)
+            print(json.dumps({f"redkitchen_{poses}": result[f"redkitchen_{poses}"]}), flush=True)
+        if "chair" in args.parts:
+            result[f"chair_{poses}"] = chair(args.out, poses, args.finish)
+            print(json.dumps({f"chair_{poses}": result[f"chair_{poses}"]}), flush=True)
+    if "memory" in args.parts:
+        result["memory"] = memory(args.out, args.finish)
+        print(json.dumps({"memory": result["memory"]}), flush=True)
+    write_json(args.out / "stream.json", {"benchmark": "stream", "machine": machine(), "result": result})
+
+
+if __name__ == "__main__":
+    main()
