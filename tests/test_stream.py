@@ -237,10 +237,12 @@ def test_the_box_grows_when_the_camera_turns_toward_new_space():
     assert len(mapper.box_growths) == 2 and field.hi[0] > 2.0 and field.lo[2] < lo0[2]
     assert np.all(field.lo <= lo0 + 1e-9) and np.all(field.hi >= hi0 - 1e-9)
     assert np.prod(field.shape) <= 1.3 * level_budget(mapper.state, cfg)  # box_shape rounds each side up
-    far = torch.tensor([[2.0, 0.0, -1.0]], dtype=torch.float32)  # on the new wall, never seen before the turn
+    new_space = torch.tensor([[1.0, 0.0, -1.0]], dtype=torch.float32)  # outside the old box, off the wall
+    new_wall = torch.tensor([[2.0, 0.0, -1.0]], dtype=torch.float32)  # seeded from the new keyframe's depth
     with torch.no_grad():
         untrained = float(torch.nn.functional.softplus(torch.tensor(field.shift))) / field.density_unit  # raw density 0
-        assert float(field.sigma(far)) == pytest.approx(untrained)
+        assert float(field.sigma(new_space)) == pytest.approx(untrained)
+        assert float(field.sigma(new_wall)) > 100 * untrained
     steps = mapper.round(0.0)
     assert len(steps) == MapperConfig().steps_per_round and np.all(np.isfinite(steps))
 

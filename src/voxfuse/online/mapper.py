@@ -11,6 +11,9 @@
   ``progress = min(it / schedule_iters, stream_progress_cap)`` while frames arrive; after the last
   frame, :meth:`Mapper.finish_progress` takes progress on to 1 over the final refinement. Growth
   does not tighten the box (``tighten_alpha = 0``): in a stream, space not seen yet is not empty.
+* **Depth seeding** (``seed_alpha``): every keyframe raises the density around its measured depth
+  (:meth:`VoxelField.seed_density`), and the fit starts past the trainer's coarse phase, so the
+  sampler visits the cells near measured surfaces instead of every cell of a room.
 * **Box growth** (:func:`grown_box`, :func:`expanded_field`): when more than
   ``grow_outside_fraction`` of a new keyframe's depth points fall outside the box, the box grows to
   hold them (plus a margin) and the field is resampled onto it at the current level's vertex
@@ -36,7 +39,7 @@ from ..sim.procedural import render_capture
 from ..training.config import RunConfig
 from ..training.frames import TrainFrames
 from ..training.optim import SparseGridAdam
-from ..training.trainer import TrainState, fit_step, initial_state
+from ..training.trainer import TrainState, fit_step, grow, initial_state
 from ..types import Capture
 
 
@@ -52,6 +55,10 @@ class MapperConfig:
     box_percentile: float = 0.5  # depth points beyond these percentiles (per axis) do not shape the box
     box_pad: float = 0.1  # the first box is the first keyframe's points padded by this fraction
     min_extent_ratio: float = 0.25  # no side of the box is shorter than this fraction of the longest
+    # Depth seeding: each keyframe raises the density around its unprojected depth to this step
+    # opacity, so mapping starts past the coarse phase (0 = off: the trainer's coarse phase, which
+    # samples every cell of the box, far too slow for a room in real time).
+    seed_alpha: float = 0.3
 
 
 @dataclass
@@ -263,8 +270,11 @@ class Mapper:
         self.store.add(kf)
         if self.state is None:
             self._create(kf)
-        elif self.bbox is None and kf.depth is not None:
+            return
+        if self.bbox is None and kf.depth is not None:
             self._maybe_grow(kf)
+        if self.mcfg.seed_alpha > 0 and kf.depth is not None:
+            self._seed(kf)
 
     def _create(self, kf: Keyframe) -> None:
         box = self.bbox
@@ -283,6 +293,18 @@ class Mapper:
         torch.manual_seed(cfg.train.seed)
         self.state = initial_state(one, cfg)
         self.box_growths.append({"keyframe": kf.name, "lo": box[0].tolist(), "hi": box[1].tolist(), "initial": True})
+        if self.mcfg.seed_alpha > 0 and kf.depth is not None:
+            self._seed(kf)
+            grow(self.state, self.cfg)  # past the coarse phase: the seeded surface is what is sampled
+
+    def _seed(self, kf: Keyframe) -> None:
+        """Raise the density around the keyframe's depth points (:meth:`VoxelField.seed_density`)
+        and refresh the occupancy, so that the sampler visits the newly seen surface."""
+        field = self.state.scene.field
+        field.seed_density(depth_world_points(kf.depth, kf.intrinsics, kf.world_from_cam, kf.distortion, stride=1),
+                           self.mcfg.seed_alpha)
+        if self.state.grown:
+            self.state.scene.occupancy = field.occupancy(self.cfg.train.occupancy_alpha)
 
     def _maybe_grow(self, kf: Keyframe) -> None:
         field = self.state.scene.field
