@@ -36,8 +36,8 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def start_viewer(run: Path, port: int, moving_size: int | None) -> subprocess.Popen:
-    args = ["view", str(run), "--port", str(port), "--full-size", str(FULL)]
+def start_viewer(run: Path, port: int, moving_size: int | None, threads: int) -> subprocess.Popen:
+    args = ["view", str(run), "--port", str(port), "--full-size", str(FULL), "--threads", str(threads)]
     if moving_size:
         args += ["--moving-size", str(moving_size)]
     proc = subprocess.Popen(VOXFUSE + args, stdout=subprocess.PIPE, text=True, cwd=REPO)
@@ -78,9 +78,9 @@ def orbit_drag(page, seconds: float, px_per_s: float = 120.0, hz: int = 30) -> t
     return start, now_ms(page)
 
 
-def measure(run: Path, moving_size: int | None, drag_s: float, stops: int) -> dict:
+def measure(run: Path, moving_size: int | None, threads: int, drag_s: float, stops: int) -> dict:
     port = free_port()
-    proc = start_viewer(run, port, moving_size)
+    proc = start_viewer(run, port, moving_size, threads)
     try:
         with open_viewer_page(f"http://127.0.0.1:{port}", PAGE, PAGE) as page:
             if wait_for_frame(page, 0.0, FULL, timeout_s=120) is None:
@@ -100,6 +100,7 @@ def measure(run: Path, moving_size: int | None, drag_s: float, stops: int) -> di
                 waits.append(None if frame is None else (frame["t"] - released) / 1000)
         return {
             "moving_size": moving_size or "adaptive",
+            "render_threads": threads,
             "drag_seconds": drag_s,
             "moving_frames_per_s": round(fps, 2),
             "moving_long_side_median": statistics.median(sides) if sides else None,
@@ -116,6 +117,35 @@ def measure(run: Path, moving_size: int | None, drag_s: float, stops: int) -> di
             proc.kill()
 
 
+def direct_render_times(run: Path, repeats: int = 3) -> dict:
+    """Median seconds of ``FittedScene.render_view`` alone at 256 and 400 px along test cameras, with
+    1 and 2 threads: the floor under the browser figures, and a gauge of how busy the CPU is (an
+    idle machine renders 400x400 in about 0.63 s with 2 threads, docs/benchmarks.md)."""
+    from voxfuse.runs import capture_of_run, load_run
+
+    import numba
+    import torch
+
+    scene, cfg, _ = load_run(run)
+    cap = capture_of_run(cfg)
+    test = cap.splits["test"]
+    out = {}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        numba.set_num_threads(threads)
+        for size in (256, FULL):
+            scale = size / cap.width
+            times = []
+            for k in range(repeats + 1):
+                i = test[k % len(test)]
+                t0 = time.perf_counter()
+                scene.render_view(cap.intrinsics[i] * scale, cap.world_from_cam[i], size, size)
+                if k:  # the first call warms caches
+                    times.append(time.perf_counter() - t0)
+            out[f"{size}x{size}_threads_{threads}_median_s"] = round(statistics.median(times), 3)
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--out", type=Path, default=Path("bench_output"))
@@ -128,13 +158,16 @@ def main() -> None:
     if not (run / "checkpoint.pt").is_file():
         data = require(SHARED_DATA / "nerf_synthetic_lego_400")
         fit = run_measured(["train", str(data), "--downscale", "4", "--max-seconds", "120", "--out", str(run), "--quiet"])
-    results = {}
-    for size in (256, None):
-        r = measure(run, size, args.drag_seconds, args.stops)
-        results["fixed_256" if size else "adaptive"] = r
-        print(f"moving at {r['moving_size']}: {r['moving_frames_per_s']} frames/s in the browser "
+    results = {"render_only_before": direct_render_times(run)}
+    print(f"render_view alone: {results['render_only_before']}")
+    for size, threads in ((256, 1), (256, 2), (None, 1)):
+        r = measure(run, size, threads, args.drag_seconds, args.stops)
+        results[f"{'fixed_256' if size else 'adaptive'}_threads_{threads}"] = r
+        print(f"moving at {r['moving_size']}, {threads} render thread(s): {r['moving_frames_per_s']} frames/s in the browser "
               f"(long side median {r['moving_long_side_median']} px); 400x400 after stopping: "
               f"{r['seconds_to_full_quality']} s")
+    results["render_only_after"] = direct_render_times(run)
+    print(f"render_view alone: {results['render_only_after']}")
     write_json(args.out / "viewer.json", {"benchmark": "viewer_lego", "machine": machine(), "run": str(run),
                                           "fit": fit, "cpu_count": os.cpu_count(), "results": results})
 

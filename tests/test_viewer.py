@@ -40,7 +40,7 @@ from voxfuse.viewer import Viewer
 from voxfuse.viewer.cameras import frame_size, opencv_camera, up_direction, vertical_fov, viser_pose
 from voxfuse.viewer.network import check_host, check_port_free, is_loopback
 from voxfuse.viewer.resolution import MovingResolution
-from voxfuse.viewer.server import render_in_bands
+from voxfuse.viewer.server import _View, pick_frame, render_in_bands
 from voxfuse.viewer.shading import depth_range, normals_from_depth, shade
 
 REPO = Path(__file__).resolve().parents[1]
@@ -214,6 +214,27 @@ def test_rendering_in_bands_equals_one_render(scene):
     assert render_in_bands(scene, intr, cap.world_from_cam[1], 48, 48, band_rays=48 * 5, interrupted=lambda: True) is None
 
 
+def test_frames_are_small_while_moving_full_when_still_and_shared_fairly():
+    def pick(views, now):
+        view, full, wait = pick_frame(views, now, still_s=0.1)
+        return ("a" if view is a else "b" if view is b else None), full, wait
+
+    cam = (np.zeros(3), np.array([1.0, 0, 0, 0]), 1.0, 1.0)
+    a = _View(client=None, camera=cam, moved_at=10.0, version=3)
+    b = _View(client=None, camera=cam, moved_at=0.0, version=1, rendered_version=1, rendered_full=True)
+    assert pick([a, b], 10.05) == ("a", False, None)  # moving: a small frame
+    a.rendered_version, a.rendered_full, a.served_at = 3, False, 10.05
+    view, full, wait = pick([a, b], 10.06)
+    assert view is None and np.isclose(wait, 0.04)  # nothing new: wait until a has been still for 0.1 s
+    assert pick([a, b], 10.15) == ("a", True, None)  # still: full quality
+    a.rendered_full = True
+    assert pick([a, b], 10.2) == (None, False, None)  # all done: sleep until woken
+    b.version += 1  # e.g. a new scene: b needs a frame; a moved again too, but b waited longer
+    a.version, a.moved_at = 4, 10.2
+    assert pick([a, b], 10.25) == ("b", True, None)
+    assert pick([_View(client=None)], 1.0) == (None, False, None)  # no camera yet
+
+
 # binding ----------------------------------------------------------------------------------------
 def test_only_loopback_addresses_count_as_local():
     assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
@@ -288,7 +309,7 @@ def test_cli_serves_the_viewer_on_loopback_until_ctrl_c(run_dir):
         out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert "viewer stopped" in out
-    assert "warning" not in err  # the capture's cameras were found and drawn
+    assert "cameras not shown" not in err  # the capture's cameras were found and drawn
 
 
 # the browser ----------------------------------------------------------------------------------
@@ -324,7 +345,7 @@ def _wait_for(condition, timeout: float = 90.0, what: str = "condition"):
 def _full_frame_after(viewer: Viewer, count: int):
     """The first full-quality frame sent after the first ``count`` frames."""
     def find():
-        frames = list(viewer.frames)[count:]
+        frames = viewer.frame_log()[count:]
         return next((f for f in frames if f.full), None)
     return _wait_for(find, what="a full-quality frame")
 
@@ -364,17 +385,17 @@ def test_browser_draws_the_scene_and_follows_the_camera(chromium, scene):
             hidden = _screenshot(page)
             changed = (np.abs(shown - hidden).max(-1) > 0.1)[CLEAR].mean()
             assert changed > 0.3, changed
-            n = len(viewer.frames)
+            n = len(viewer.frame_log())
             viewer.set_render_visible(True)
             _full_frame_after(viewer, n)
 
             # drag the mouse: the browser's camera turns, the viewer renders it
-            n = len(viewer.frames)
+            n = len(viewer.frame_log())
             drag(page, 300, 400, 150, 40, seconds=1.0)
             released = time.perf_counter()
-            moved = _wait_for(lambda: next((f for f in list(viewer.frames)[n:] if f.full and f.sent_at > released), None),
+            moved = _wait_for(lambda: next((f for f in viewer.frame_log()[n:] if f.full and f.sent_at > released), None),
                               what="a full-quality frame after the drag")
-            assert any(not f.full for f in list(viewer.frames)[n:])  # small frames while moving
+            assert any(not f.full for f in viewer.frame_log()[n:])  # small frames while moving
             assert np.abs(moved.world_from_cam - first.world_from_cam).max() > 0.1
             page.wait_for_timeout(2000)
             after = _screenshot(page)
@@ -386,18 +407,18 @@ def test_browser_draws_the_scene_and_follows_the_camera(chromium, scene):
             k = 3
             pose = cap.world_from_cam[k]
             client = next(iter(viewer.clients().values()))
-            n = len(viewer.frames)
+            n = len(viewer.frame_log())
             with client.atomic():
                 client.camera.up_direction = -pose[:3, 1]
                 client.camera.position = pose[:3, 3]
                 client.camera.look_at = pose[:3, 3] + pose[:3, 2]
                 client.camera.fov = vertical_fov(cap.intrinsics[k], cap.height)
-            frame = _wait_for(lambda: next((f for f in list(viewer.frames)[n:]
+            frame = _wait_for(lambda: next((f for f in viewer.frame_log()[n:]
                                             if f.full and np.abs(f.world_from_cam - pose).max() < 1e-3), None),
                               what="a frame from the capture camera")
             assert np.isclose(frame.intrinsics[1], frame.height / cap.height * cap.intrinsics[k][1], rtol=1e-3)
 
             for mode in ("depth", "normal", "opacity"):
-                n = len(viewer.frames)
+                n = len(viewer.frame_log())
                 viewer.set_mode(mode)
-                _wait_for(lambda: any(f.full and f.mode == mode for f in list(viewer.frames)[n:]), what=f"a {mode} frame")
+                _wait_for(lambda: any(f.full and f.mode == mode for f in viewer.frame_log()[n:]), what=f"a {mode} frame")

@@ -31,6 +31,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--moving-size", type=int, metavar="PX",
                    help="long side in pixels of the frames rendered while the camera moves (default: adapted so "
                    "that a frame takes about 0.1 s)")
+    p.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="CPU threads for rendering (default 1: leaves a core to the browser)")
     p.set_defaults(run=run)
 
 
@@ -39,12 +41,14 @@ def run(args) -> int:
 
     if not 0 <= args.port <= 65535:
         raise VoxfuseError(f"--port {args.port}: not a TCP port (0-65535)")
+    if args.threads < 1:
+        raise VoxfuseError(f"--threads {args.threads}: expected at least 1")
     for flag, value in (("--full-size", args.full_size), ("--moving-size", args.moving_size)):
         if value is not None and not 16 <= value <= 4096:
             raise VoxfuseError(f"{flag} {value}: expected 16 to 4096 pixels")
     scene, cfg, state = load_run(args.run_dir)
     viewer = Viewer(scene, host=args.host or LOCAL_HOST, port=args.port, allow_remote=args.host is not None,
-                    full_size=args.full_size, moving_size=args.moving_size)
+                    full_size=args.full_size, moving_size=args.moving_size, render_threads=args.threads)
     try:
         viewer.add_history(_history(args.run_dir, state))
         print(f"viewer of {args.run_dir} at {viewer.url} (Ctrl-C to stop)", flush=True)

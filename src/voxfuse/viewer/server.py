@@ -29,7 +29,9 @@ import time
 import traceback
 from collections import deque
 
+import numba
 import numpy as np
+import torch
 import viser
 
 from ..errors import VoxfuseError
@@ -52,7 +54,7 @@ class FrameRecord:
     height: int
     width: int
     full: bool
-    render_s: float
+    seconds: float  # render, shading and encoding
     mode: str
     intrinsics: np.ndarray  # [fx, fy, cx, cy] of the rendered image
     world_from_cam: np.ndarray  # OpenCV camera the browser reported
@@ -68,6 +70,7 @@ class _View:
     version: int = 0  # bumped by camera, scene, mode and size changes
     rendered_version: int = -1
     rendered_full: bool = False
+    served_at: float = 0.0  # when the render thread last took a frame of this view
 
 
 @dataclasses.dataclass
@@ -85,11 +88,15 @@ class Viewer:
     ``host`` must be a loopback address unless ``allow_remote`` (the CLI sets it when ``--host``
     is given). ``port=0`` takes any free port (see :attr:`port`). ``moving_size`` fixes the long
     side of frames rendered while the camera moves; by default it adapts to ``target_frame_s``.
+    ``render_threads`` (torch and numba threads of the render thread only; None: their defaults)
+    is 1 by default: measured on the shared 2-core machine, one thread rendered a 128x128 lego
+    frame in 0.18 s against 0.56-0.79 s with two, whose parallel regions wait on busy cores; it
+    also leaves a core to training and to the browser.
     """
 
     def __init__(self, scene: FittedScene, *, host: str = LOCAL_HOST, port: int = 8080, allow_remote: bool = False,
                  full_size: int = 400, moving_size: int | None = None, target_frame_s: float = 0.1,
-                 still_s: float = 0.15, label: str = "voxfuse"):
+                 still_s: float = 0.1, render_threads: int | None = 1, label: str = "voxfuse"):
         check_host(host, allow_remote)
         check_port_free(host, port)
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner
@@ -102,6 +109,7 @@ class Viewer:
         self.port = self._server.get_port()
         self.full_size = int(full_size)
         self.still_s = float(still_s)
+        self.render_threads = render_threads
         self.resolution = MovingResolution(target_frame_s, max_side=self.full_size, fixed=moving_size)
         self.frames: deque[FrameRecord] = deque(maxlen=10000)
         self.last_image: np.ndarray | None = None
@@ -216,6 +224,11 @@ class Viewer:
         if self._cameras_input.value != visible:
             self._cameras_input.value = visible
 
+    def frame_log(self) -> list[FrameRecord]:
+        """The frames sent so far (the latest 10000), oldest first."""
+        with self._cond:
+            return list(self.frames)
+
     def clients(self) -> dict[int, viser.ClientHandle]:
         return self._server.get_clients()
 
@@ -319,6 +332,9 @@ class Viewer:
 
     # rendering (the render thread) ---------------------------------------------------------------
     def _render_loop(self) -> None:
+        if self.render_threads:  # thread-local in both libraries: the caller's threads keep their setting
+            torch.set_num_threads(self.render_threads)
+            numba.set_num_threads(min(self.render_threads, numba.config.NUMBA_NUM_THREADS))
         while True:
             with self._cond:
                 if self._closed:
@@ -336,22 +352,14 @@ class Viewer:
                     job.view.rendered_version, job.view.rendered_full = job.version, True
 
     def _next_job(self, now: float) -> tuple[_Job | None, float | None]:
-        """The next frame to render (caller holds the lock), or how long to wait for one: a moving
-        frame while the camera moved less than ``still_s`` ago, else the full-quality frame."""
-        wait = None
+        """The next frame to render (caller holds the lock), or how long to wait for one."""
         if not self._show_render:
             return None, None
-        for view in self._views.values():
-            if view.camera is None:
-                continue
-            still_for = now - view.moved_at
-            if view.rendered_version != view.version:
-                return _Job(view, view.version, view.camera, still_for >= self.still_s, now), None
-            if not view.rendered_full:
-                if still_for >= self.still_s:
-                    return _Job(view, view.version, view.camera, True, now), None
-                wait = self.still_s - still_for if wait is None else min(wait, self.still_s - still_for)
-        return None, wait
+        view, full, wait = pick_frame(self._views.values(), now, self.still_s)
+        if view is None:
+            return None, wait
+        view.served_at = now
+        return _Job(view, view.version, view.camera, full, now), None
 
     def _render_job(self, job: _Job, scene: FittedScene, mode: str) -> None:
         position, wxyz, fov, aspect = job.camera
@@ -364,15 +372,16 @@ class Viewer:
             return
         rgb, z, opacity = out
         image = shade(mode, rgb, z, opacity, intr, pose, depth_range(pose, scene.field.lo, scene.field.hi))
-        seconds = time.perf_counter() - t0
-        self.resolution.record(seconds, height * width)
         with self._cond:
             if self._closed or not self._show_render or self._views.get(job.view.client.client_id) is not job.view:
                 return  # closing, hidden, or the browser has gone
             job.view.client.scene.set_background_image(image, format="jpeg", jpeg_quality=90 if job.full else 75)
             job.view.rendered_version, job.view.rendered_full = job.version, job.full
-            self.frames.append(FrameRecord(time.perf_counter(), height, width, job.full, seconds, mode, intr, pose))
+            sent = time.perf_counter()
+            seconds = sent - t0  # the whole frame: render, shading, JPEG encoding
+            self.frames.append(FrameRecord(sent, height, width, job.full, seconds, mode, intr, pose))
             self.last_image = image
+        self.resolution.record(seconds, height * width)
         self._show_status(height, width, seconds, job.full)
 
     def _show_status(self, height: int, width: int, seconds: float, full: bool) -> None:
@@ -381,6 +390,30 @@ class Viewer:
             self._status_at = now
             kind = "full quality" if full else "moving"
             self._status.content = f"{width}x{height}, {1000 * seconds:.0f} ms ({kind})"
+
+
+def pick_frame(views, now: float, still_s: float) -> tuple[_View | None, bool, float | None]:
+    """Which view to render next and whether at full quality, else how long until one is due.
+
+    A view needs a frame when something changed since its last one (a moving frame while its
+    camera moved less than ``still_s`` ago, else full quality), or when its last frame was a moving
+    one and the camera has now been still for ``still_s`` (full quality). Among the views that need
+    one, the one served longest ago goes first, so one busy browser cannot starve another. Returns
+    ``(view, full, None)`` or ``(None, False, seconds_to_wait or None for 'until woken')``.
+    """
+    wait, due = None, []
+    for view in views:
+        if view.camera is None:
+            continue
+        still_for = now - view.moved_at
+        if view.rendered_version != view.version or (not view.rendered_full and still_for >= still_s):
+            due.append((view.served_at, view, still_for >= still_s))
+        elif not view.rendered_full:
+            wait = still_s - still_for if wait is None else min(wait, still_s - still_for)
+    if not due:
+        return None, False, wait
+    _, view, full = min(due, key=lambda d: d[0])
+    return view, full, None
 
 
 def render_in_bands(scene: FittedScene, intrinsics, world_from_cam, height: int, width: int,
