@@ -158,7 +158,7 @@ def main() -> None:
     if not (run / "checkpoint.pt").is_file():
         data = require(SHARED_DATA / "nerf_synthetic_lego_400")
         fit = run_measured(["train", str(data), "--downscale", "4", "--max-seconds", "120", "--out", str(run), "--quiet"])
-    results = {"render_only_before": direct_render_times(run)}
+    results = {"load_average_before": os.getloadavg(), "render_only_before": direct_render_times(run)}
     print(f"render_view alone: {results['render_only_before']}")
     for size, threads in ((256, 1), (256, 2), (None, 1)):
         r = measure(run, size, threads, args.drag_seconds, args.stops)
@@ -167,6 +167,7 @@ def main() -> None:
               f"(long side median {r['moving_long_side_median']} px); 400x400 after stopping: "
               f"{r['seconds_to_full_quality']} s")
     results["render_only_after"] = direct_render_times(run)
+    results["load_average_after"] = os.getloadavg()
     print(f"render_view alone: {results['render_only_after']}")
     write_json(args.out / "viewer.json", {"benchmark": "viewer_lego", "machine": machine(), "run": str(run),
                                           "fit": fit, "cpu_count": os.cpu_count(), "results": results})

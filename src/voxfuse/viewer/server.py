@@ -2,7 +2,8 @@
 browser's camera, on a background thread.
 
 For every connected browser the render thread keeps the camera it last reported. While the camera
-moves it renders small frames (:class:`MovingResolution` picks the size for about 0.1 s a frame);
+moves it renders small frames (:class:`MovingResolution` picks the size for about 0.1 s a frame,
+skipping samples of low compositing weight, ``MOVING_WEIGHT_THRESHOLD``);
 once the camera has been still for ``still_s`` it renders the full-quality frame (long side
 ``full_size``), in bands of rows so that a new camera movement interrupts it. Frames go to the
 browser as the scene's background image (JPEG). Nothing here blocks viser's event loop: camera
@@ -43,6 +44,13 @@ from .shading import MODES, depth_range, shade
 
 #: Rays per band of a full-quality frame: between bands the render checks whether the camera moved.
 BAND_RAYS = 16384
+#: Frames skip samples whose compositing weight is below these (or the scene's own threshold if
+#: higher). Full quality: 1e-3, what ``load_run`` renders with after training (docs/benchmarks.md:
+#: -0.004 dB against 1e-4); a scene handed over by the training loop (threshold 0: every sample)
+#: gets the same. Moving: 1e-2, measured on the lego field at 256x256 with one thread 1.5x faster
+#: than 1e-3 and 43 dB PSNR against the 1e-3 frame.
+FULL_WEIGHT_THRESHOLD = 1e-3
+MOVING_WEIGHT_THRESHOLD = 1e-2
 MAX_FRUSTA = 300
 
 
@@ -366,6 +374,9 @@ class Viewer:
         side = self.full_size if job.full else self.resolution.long_side(aspect)
         intr, pose, height, width = opencv_camera(position, wxyz, fov, aspect, side)
         t0 = time.perf_counter()
+        threshold = FULL_WEIGHT_THRESHOLD if job.full else MOVING_WEIGHT_THRESHOLD
+        if scene.settings.weight_threshold < threshold:
+            scene = dataclasses.replace(scene, settings=dataclasses.replace(scene.settings, weight_threshold=threshold))
         interrupted = (lambda: job.view.moved_at > job.started) if job.full else (lambda: False)
         out = render_in_bands(scene, intr, pose, height, width, interrupted=interrupted)
         if out is None:  # the camera moved: a moving frame comes next
