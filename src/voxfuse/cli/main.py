@@ -10,6 +10,7 @@ from . import dataset, demo, eval_geometry, evaluate, export, render, simulate, 
 from . import eval_trajectory, simulate_imu
 from . import prior
 from . import stream
+from . import track
 
 COMMANDS = {
     "train": train, "eval": evaluate, "render": render, "demo": demo, "simulate": simulate, "dataset": dataset,
@@ -17,6 +18,7 @@ COMMANDS = {
     "simulate-imu": simulate_imu, "eval-trajectory": eval_trajectory,
     "prior": prior,
     "stream": stream,
+    "track": track,
 }
 
 

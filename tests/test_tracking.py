@@ -1,0 +1,348 @@
+"""RGB-D (+ IMU) tracking: odometry against the model, the factor-graph conventions, the tracker on a
+tiny rendered capture with and without IMU, the ``voxfuse track`` CLI and its bad input.
+
+The scene is the procedural one (voxfuse.sim.procedural: spheres and a box on a checkerboard tile,
+world +z up) rendered by exact ray casting along a slow part of the simulator's smooth hand-held
+trajectory, with the exact IMU of a rig-mounted sensor (voxfuse.sim.trajectory)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import gtsam
+import numpy as np
+import open3d as o3d
+import pytest
+from gtsam.symbol_shorthand import X
+
+from voxfuse.camera import look_at_pose, world_rays
+from voxfuse.cli.main import main
+from voxfuse.errors import VoxfuseError
+from voxfuse.evaluation.trajectory import trajectory_errors
+from voxfuse.io import load_capture
+from voxfuse.io.euroc import write_euroc_imu
+from voxfuse.io.tum import read_tum_trajectory
+from voxfuse.poses.odometry import (LocalModel, OdometryConfig, align, constrained_directions, count_valid_depth,
+                                    image_array, point_to_plane_information, pyramid_levels, rgbd_image)
+from voxfuse.poses.tracker import (TrackerConfig, _right_information, _to_imu_information, constant_velocity,
+                                   rotation_angle_deg, track)
+from voxfuse.sim import procedural
+from voxfuse.sim.simulate import default_imu_from_cam
+from voxfuse.sim.trajectory import Attached, Trajectory, imu_readings
+from voxfuse.types import Capture, ImuSamples
+
+GRAVITY = np.array([0.0, 0.0, -9.81])  # the procedural world is +z up
+SIZE = 64
+FPS = 15.0
+
+
+def _render(pose: np.ndarray, intr: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    origins, dirs, dz = world_rays(intr, pose, size, size)
+    color, t = procedural.cast(origins, dirs)
+    depth = np.where(np.isfinite(t), t * dz, 0.0)
+    return color.reshape(size, size, 3).astype(np.float32), depth.reshape(size, size).astype(np.float32)
+
+
+def _intrinsics(size: int, fov_deg: float = 60.0) -> np.ndarray:
+    f = 0.5 * size / np.tan(np.radians(fov_deg) / 2)
+    return np.array([f, f, size / 2, size / 2])
+
+
+def rendered_capture(n: int = 16, size: int = SIZE, with_imu: bool = True, duration: float = 40.0) -> Capture:
+    """``n`` frames at ``FPS`` along the start of a hand-held orbit that takes ``duration`` s (slow:
+    about 2 cm and 0.5 deg per frame), with the exact 200 Hz IMU of the simulator's rig."""
+    traj = Trajectory("handheld", duration, np.array([0.0, 0.0, 0.25]), 1.5, 1.0, np.array([0.0, 0.0, 1.0]), seed=3)
+    times = np.arange(n) / FPS
+    poses = traj.world_from_body(times)
+    intr = _intrinsics(size)
+    frames = [_render(p, intr, size) for p in poses]
+    imu = imu_from_cam = gravity = None
+    if with_imu:
+        imu_from_cam = default_imu_from_cam()
+        body = Attached(traj, np.linalg.inv(imu_from_cam))
+        imu_t = np.arange(-0.01, times[-1] + 0.02, 1 / 200.0)
+        gyro, accel = imu_readings(body, imu_t, GRAVITY)
+        imu, gravity = ImuSamples(imu_t, accel, gyro, source="test IMU"), GRAVITY
+    return Capture(
+        images=np.stack([c for c, _ in frames]), intrinsics=np.tile(intr, (n, 1)), world_from_cam=poses,
+        depths=np.stack([d for _, d in frames]), timestamps=times,
+        splits={"train": np.array([k for k in range(n) if k % 8]), "test": np.arange(0, n, 8)},
+        frame_names=[f"frame_{k:04d}" for k in range(n)], source="test capture", imu=imu,
+        imu_from_cam=imu_from_cam, gravity_world=gravity,
+    ).validate()
+
+
+@pytest.fixture(scope="module")
+def capture() -> Capture:
+    return rendered_capture()
+
+
+def _quiet():
+    return o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
+
+
+def _ate(result, cap) -> float:
+    return trajectory_errors(result.timestamps, result.world_from_cam, cap.timestamps, cap.world_from_cam).ate_m["rmse"]
+
+
+# --- closed forms ------------------------------------------------------------------------------
+
+
+def test_point_to_plane_information_of_a_wall_has_rank_three():
+    # A wall z = 2 facing the camera: only the tilts and the translation along z are constrained
+    # (J_i = [(y_i, -x_i, 0), (0, 0, 1)]); tz's information is the number of correspondences.
+    depth = np.full((24, 32), 2.0)
+    info, n = point_to_plane_information(depth, depth, [30, 30, 16, 12], np.eye(4), 0.07, 3.0)
+    assert n == 22 * 30  # the border row and column have no central-difference normal
+    assert np.linalg.matrix_rank(info, tol=1e-6 * info.max()) == 3
+    assert info[5, 5] == pytest.approx(n)
+    assert np.allclose(info[[2, 3, 4]], 0) and np.allclose(info[:, [2, 3, 4]], 0)
+    assert constrained_directions(info, 2.0, 1e-4) == 3
+
+
+def test_point_to_plane_information_of_a_rendered_scene_constrains_all_directions(capture):
+    depth = capture.depths[0]
+    info, n = point_to_plane_information(depth, depth, capture.intrinsics[0], np.eye(4), 0.07, 5.0)
+    assert n > 0.5 * count_valid_depth(depth, OdometryConfig(depth_max=5.0))
+    assert constrained_directions(info, float(np.median(depth[depth > 0])), 1e-4) == 6
+
+
+def test_pyramid_levels():
+    assert pyramid_levels(17000, 3, 200) == 3  # 17000 / 16 = 1062 >= 200
+    assert pyramid_levels(1000, 3, 200) == 2
+    assert pyramid_levels(500, 3, 200) == 1
+
+
+def test_constant_velocity_extrapolates_the_last_motion():
+    a, b = np.eye(4), np.eye(4)
+    b[0, 3] = 1.0
+    b[:3, :3] = gtsam.Rot3.Rz(0.1).matrix()
+    c = constant_velocity(a, b, 1.0, 2.0)  # twice the interval: twice the motion
+    expected = b @ gtsam.Pose3.Expmap(2 * gtsam.Pose3.Logmap(gtsam.Pose3(b))).matrix()
+    assert np.allclose(c, expected)
+    assert rotation_angle_deg(c) == pytest.approx(np.degrees(0.3))
+
+
+def test_visual_factor_frames_reproduce_the_measured_camera_pose():
+    # A BetweenFactor on IMU states built from a camera measurement (its information turned from
+    # Open3D's left perturbation to gtsam's right one, then into the IMU frame) puts the camera
+    # exactly where the measurement says.
+    rng = np.random.default_rng(0)
+
+    def random_pose():
+        return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)).matrix()
+
+    world_from_cam0, ref_from_cam, imu_from_cam = random_pose(), random_pose(), random_pose()
+    cam_from_imu = np.linalg.inv(imu_from_cam)
+    info = np.diag([1.0, 2, 3, 4, 5, 6])
+    noise = gtsam.noiseModel.Gaussian.Information(_to_imu_information(_right_information(info, ref_from_cam), imu_from_cam))
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    x0 = gtsam.Pose3(world_from_cam0 @ cam_from_imu)
+    graph.add(gtsam.PriorFactorPose3(X(0), x0, gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    graph.add(gtsam.BetweenFactorPose3(X(0), X(1), gtsam.Pose3(imu_from_cam @ ref_from_cam @ cam_from_imu), noise))
+    values.insert(X(0), x0)
+    values.insert(X(1), gtsam.Pose3(world_from_cam0 @ random_pose()))
+    est = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    assert np.allclose(est.atPose3(X(1)).matrix() @ imu_from_cam, world_from_cam0 @ ref_from_cam, atol=1e-8)
+
+
+def test_right_information_matches_a_numerical_perturbation():
+    # Omega_R = Ad^T Omega_L Ad: the quadratic form is the same whether the pose is perturbed on
+    # the left (Exp(xi_L) T) or on the right (T Exp(xi_R)) by the same small motion.
+    rng = np.random.default_rng(1)
+    T = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+    a = rng.normal(size=(6, 6))
+    info_left = a @ a.T
+    xi_r = 1e-6 * rng.normal(size=6)
+    moved = T.compose(gtsam.Pose3.Expmap(xi_r))
+    xi_l = gtsam.Pose3.Logmap(moved.compose(T.inverse()))
+    right = _right_information(info_left, T.matrix())
+    assert xi_r @ right @ xi_r == pytest.approx(xi_l @ info_left @ xi_l, rel=1e-4)
+
+
+# --- odometry on a synthetic pair with a known motion -----------------------------------------
+
+
+def test_odometry_recovers_a_known_motion():
+    # Frame b is frame a moved by 3.9 cm and turned by 1.5 deg; aligning b to a (the keyframe)
+    # from the identity recovers a_from_b.
+    intr = _intrinsics(96)
+    pose_a = look_at_pose(np.array([1.3, -1.0, 1.3]), np.array([0.0, 0.0, 0.25]), np.array([0.0, 0.0, 1.0]))
+    motion = gtsam.Pose3(gtsam.Rot3.Expmap(np.radians([0.8, -1.2, 0.5])), np.array([0.03, -0.02, 0.015])).matrix()
+    color_a, depth_a = _render(pose_a, intr, 96)
+    color_b, depth_b = _render(pose_a @ motion, intr, 96)
+    cfg = OdometryConfig(depth_max=6.0)
+    with _quiet():
+        result = align(rgbd_image(color_b, depth_b), rgbd_image(color_a, depth_a), intr, np.eye(4), cfg,
+                       count_valid_depth(depth_b, cfg), 2.0)
+    assert result.ok, result.reason
+    err = np.linalg.inv(motion) @ result.ref_from_cam
+    assert np.linalg.norm(err[:3, 3]) < 0.005
+    assert rotation_angle_deg(err) < 0.2
+    assert result.overlap > 0.8
+
+
+def test_model_render_matches_the_integrated_depth(capture):
+    # One frame fused into the TSDF and ray-cast from its own pose gives back its depth
+    # (up to the TSDF's smoothing at depth edges), and the first cast is complete.
+    cfg = OdometryConfig(depth_max=6.0, voxel_size=0.02)
+    depth = capture.depths[0]
+    with _quiet():
+        model = LocalModel(capture.intrinsics[0], SIZE, SIZE, cfg)
+        model.integrate(rgbd_image(capture.images[0], depth), capture.world_from_cam[0])
+        first = image_array(model.render(capture.world_from_cam[0]).depth)
+        again = image_array(model.render(capture.world_from_cam[0]).depth)
+    assert np.array_equal(first > 0, again > 0)
+    both = (first > 0) & (depth > 0)
+    assert both.sum() > 0.8 * (depth > 0).sum()
+    assert np.median(np.abs(first[both] - depth[both])) < 0.02  # pixels of 3 cm at 1.8 m
+
+
+def test_odometry_reports_too_few_valid_pixels(capture):
+    cfg = OdometryConfig(depth_max=6.0)
+    sparse = np.zeros_like(capture.depths[1])
+    sparse[:5, :5] = capture.depths[1][:5, :5]
+    with _quiet():
+        model = LocalModel(capture.intrinsics[0], SIZE, SIZE, cfg)
+        model.integrate(rgbd_image(capture.images[0], capture.depths[0]), capture.world_from_cam[0])
+        result = align(rgbd_image(capture.images[1], sparse), model.render(capture.world_from_cam[0]), capture.intrinsics[0],
+                       np.eye(4), cfg, count_valid_depth(sparse, cfg), 3.0)
+    assert not result.ok and "few valid depth pixels" in result.reason
+
+
+# --- the tracker --------------------------------------------------------------------------------
+
+
+def _config():
+    # 64x64 pixels of 3 cm at 1.8 m: a 1 cm TSDF would be full of holes; 2 cm voxels.
+    return TrackerConfig(odometry=OdometryConfig(depth_max=6.0, voxel_size=0.02, min_valid_pixels=100))
+
+
+@pytest.mark.parametrize("use_imu", [False, True])
+def test_track_a_tiny_capture(capture, use_imu):
+    with _quiet():
+        result = track(capture, _config(), use_imu=use_imu)
+    assert [f.status for f in result.frames] == ["tracked"] * capture.n_frames
+    assert np.allclose(result.world_from_cam[0], capture.world_from_cam[0], atol=1e-6)  # the gauge
+    assert _ate(result, capture) < 0.01  # metres, over a path of about 0.3 m
+    assert result.imu_used == ("gyroscope + accelerometer" if use_imu else "none")
+
+
+def _drop_depth(cap: Capture, frames) -> Capture:
+    depths = cap.depths.copy()
+    depths[list(frames)] = 0.0
+    return dataclasses.replace(cap, depths=depths)
+
+
+def test_lost_frames_are_reported_and_the_imu_carries_them(capture):
+    cap = _drop_depth(capture, [6, 7, 8])
+    with _quiet():
+        visual = track(cap, _config(), use_imu=False)
+        inertial = track(cap, _config(), use_imu=True)
+    assert [f.status for f in visual.frames[5:10]] == ["tracked", "lost", "lost", "lost", "tracked"]
+    assert visual.lost_stretches() == [(6, 8, visual.frames[6].reason)]
+    assert "few valid depth pixels" in visual.frames[6].reason
+    assert visual.frames[9].relocalised
+    assert [f.status for f in inertial.frames[5:10]] == ["tracked", "imu-only", "imu-only", "imu-only", "tracked"]
+    est, gt = inertial.world_from_cam, capture.world_from_cam
+    for k in (6, 7, 8):  # carried by the IMU from frame 5 (measured: 4-11 mm)
+        moved = (np.linalg.inv(est[5]) @ est[k])[:3, 3] - (np.linalg.inv(gt[5]) @ gt[k])[:3, 3]
+        assert np.linalg.norm(moved) < 0.015
+    assert _ate(inertial, capture) < 0.01
+
+
+# --- bad input ------------------------------------------------------------------------------------
+
+
+def test_a_capture_without_depth_is_refused(capture):
+    with pytest.raises(VoxfuseError, match="needs depth maps"):
+        track(dataclasses.replace(capture, depths=None))
+
+
+def test_timestamps_out_of_order_name_the_frame(capture):
+    times = capture.timestamps.copy()
+    times[5], times[6] = times[6], times[5]
+    with pytest.raises(VoxfuseError, match=r"frame 6 \(frame_0006\)"):
+        track(dataclasses.replace(capture, timestamps=times))
+
+
+def test_imu_that_does_not_cover_the_frames_is_refused(capture):
+    imu = capture.imu
+    short = ImuSamples(imu.timestamps[:100], imu.accel[:100], imu.gyro[:100], source="short.csv")
+    with pytest.raises(VoxfuseError, match="short.csv: IMU covers"):
+        track(dataclasses.replace(capture, imu=short))
+
+
+def test_a_missing_extrinsic_is_refused_unless_the_imu_is_ignored(capture):
+    cap = dataclasses.replace(capture, imu_from_cam=None)
+    with pytest.raises(VoxfuseError, match="no imu_from_cam"):
+        track(cap)
+    small = rendered_capture(n=3)
+    with _quiet():
+        assert track(dataclasses.replace(small, imu_from_cam=None), _config(), use_imu=False).counts()["tracked"] == 3
+
+
+def test_captures_without_timestamps_need_a_frame_rate(capture):
+    with pytest.raises(VoxfuseError, match="give --fps"):
+        track(dataclasses.replace(capture, timestamps=None, imu=None))
+
+
+# --- the CLI, in-process --------------------------------------------------------------------------
+
+
+def _write_capture(cap: Capture, folder, with_imu: bool):
+    path = procedural.write_nerfstudio(cap, folder)
+    meta = json.loads(path.read_text())
+    for fr, t in zip(meta["frames"], cap.timestamps):
+        fr["timestamp"] = float(t)
+    if with_imu:
+        write_euroc_imu(folder / "imu.csv", cap.imu.timestamps, cap.imu.gyro, cap.imu.accel)
+        meta.update(imu_path="imu.csv", imu_from_cam=cap.imu_from_cam.tolist(), gravity_world=cap.gravity_world.tolist())
+    path.write_text(json.dumps(meta))
+    return folder
+
+
+@pytest.mark.parametrize("with_imu", [False, True])
+def test_cli_writes_outputs_that_load_back(capture, tmp_path, capsys, with_imu):
+    src = _write_capture(capture, tmp_path / "cap", with_imu)
+    out = tmp_path / "track"
+    args = ["track", str(src), "--out", str(out), "--depth-max", "6", "--voxel-size", "0.02"] + ([] if with_imu else ["--no-imu"])
+    assert main(args) == 0
+    summary = capsys.readouterr().out
+    assert f"tracked {capture.n_frames} / imu-only 0 / lost 0" in summary
+    tracked = load_capture(out)  # a nerfstudio capture naming the original files
+    assert tracked.n_frames == capture.n_frames
+    assert np.allclose(tracked.images, capture.images, atol=1 / 255)
+    assert np.array_equal(tracked.splits["test"], capture.splits["test"])
+    assert np.array_equal(tracked.splits["train"], capture.splits["train"])
+    assert np.allclose(tracked.world_from_cam[0], capture.world_from_cam[0], atol=1e-6)
+    assert (tracked.imu is not None) == with_imu
+    times, poses = read_tum_trajectory(out / "trajectory.txt")
+    assert np.allclose(times, capture.timestamps)
+    assert np.allclose(poses, tracked.world_from_cam, atol=1e-6)
+    ate = trajectory_errors(times, poses, capture.timestamps, capture.world_from_cam).ate_m["rmse"]
+    assert ate < 0.01
+    status = json.loads((out / "track_status.json").read_text())
+    assert status["counts"] == {"tracked": capture.n_frames, "imu-only": 0, "lost": 0}
+    assert [f["status"] for f in status["frames"]] == ["tracked"] * capture.n_frames
+
+
+def test_cli_reports_lost_tracking_from_its_first_frame(capture, tmp_path, capsys):
+    src = _write_capture(_drop_depth(capture, [6, 7, 8]), tmp_path / "cap", with_imu=False)
+    out = tmp_path / "track"
+    assert main(["track", str(src), "--out", str(out), "--depth-max", "6", "--voxel-size", "0.02"]) == 1
+    err = capsys.readouterr().err
+    assert "tracking lost at frames 6-8 (from images/frame_0006)" in err
+    times, _ = read_tum_trajectory(out / "trajectory.txt")
+    assert len(times) == capture.n_frames - 3  # lost frames are not in the trajectory
+    tracked = load_capture(out)
+    assert 8 not in tracked.splits["test"] and 6 not in tracked.splits["train"]
+
+
+def test_cli_bad_extrinsic_file(capture, tmp_path, capsys):
+    src = _write_capture(capture, tmp_path / "cap", with_imu=False)
+    bad = tmp_path / "m.txt"
+    bad.write_text("1 0 0\n0 1 0\n0 0 2\n")
+    assert main(["track", str(src), "--out", str(tmp_path / "o"), "--imu-from-cam", str(bad)]) == 2
+    assert "not a rotation" in capsys.readouterr().err
