@@ -36,8 +36,10 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def start_viewer(run: Path, port: int, moving_size: int | None, threads: int) -> subprocess.Popen:
-    args = ["view", str(run), "--port", str(port), "--full-size", str(FULL), "--threads", str(threads)]
+def start_viewer(run: Path, port: int, moving_size: int | None, threads: int | None) -> subprocess.Popen:
+    args = ["view", str(run), "--port", str(port), "--full-size", str(FULL)]
+    if threads:
+        args += ["--threads", str(threads)]
     if moving_size:
         args += ["--moving-size", str(moving_size)]
     proc = subprocess.Popen(VOXFUSE + args, stdout=subprocess.PIPE, text=True, cwd=REPO)
@@ -78,7 +80,7 @@ def orbit_drag(page, seconds: float, px_per_s: float = 120.0, hz: int = 30) -> t
     return start, now_ms(page)
 
 
-def measure(run: Path, moving_size: int | None, threads: int, drag_s: float, stops: int) -> dict:
+def measure(run: Path, moving_size: int | None, threads: int | None, drag_s: float, stops: int) -> dict:
     port = free_port()
     proc = start_viewer(run, port, moving_size, threads)
     try:
@@ -100,7 +102,7 @@ def measure(run: Path, moving_size: int | None, threads: int, drag_s: float, sto
                 waits.append(None if frame is None else (frame["t"] - released) / 1000)
         return {
             "moving_size": moving_size or "adaptive",
-            "render_threads": threads,
+            "render_threads": threads or "auto",
             "drag_seconds": drag_s,
             "moving_frames_per_s": round(fps, 2),
             "moving_long_side_median": statistics.median(sides) if sides else None,
@@ -160,10 +162,10 @@ def main() -> None:
         fit = run_measured(["train", str(data), "--downscale", "4", "--max-seconds", "120", "--out", str(run), "--quiet"])
     results = {"load_average_before": os.getloadavg(), "render_only_before": direct_render_times(run)}
     print(f"render_view alone: {results['render_only_before']}")
-    for size, threads in ((256, 1), (256, 2), (None, 1)):
+    for size, threads in ((256, 1), (256, 2), (256, None), (None, None)):
         r = measure(run, size, threads, args.drag_seconds, args.stops)
-        results[f"{'fixed_256' if size else 'adaptive'}_threads_{threads}"] = r
-        print(f"moving at {r['moving_size']}, {threads} render thread(s): {r['moving_frames_per_s']} frames/s in the browser "
+        results[f"{'fixed_256' if size else 'adaptive'}_threads_{threads or 'auto'}"] = r
+        print(f"moving at {r['moving_size']}, threads {r['render_threads']}: {r['moving_frames_per_s']} frames/s in the browser "
               f"(long side median {r['moving_long_side_median']} px); 400x400 after stopping: "
               f"{r['seconds_to_full_quality']} s")
     results["render_only_after"] = direct_render_times(run)
