@@ -91,16 +91,21 @@ def main() -> None:
     p.add_argument("--poses", nargs="+", default=["gt", "track"], choices=["gt", "track"])
     args = p.parse_args()
     result = {}
+
+    def part(name, fn, *fn_args):
+        try:
+            result[name] = fn(*fn_args)
+        except SystemExit as exc:  # a failed command: recorded, the other parts still run
+            result[name] = {"error": str(exc)}
+        print(json.dumps({name: result[name]}), flush=True)
+
     for poses in args.poses:
         if "redkitchen" in args.parts:
-            result[f"redkitchen_{poses}"] = redkitchen(args.out, poses, args.finish)
-            print(json.dumps({f"redkitchen_{poses}": result[f"redkitchen_{poses}"]}), flush=True)
+            part(f"redkitchen_{poses}", redkitchen, args.out, poses, args.finish)
         if "chair" in args.parts:
-            result[f"chair_{poses}"] = chair(args.out, poses, args.finish)
-            print(json.dumps({f"chair_{poses}": result[f"chair_{poses}"]}), flush=True)
+            part(f"chair_{poses}", chair, args.out, poses, args.finish)
     if "memory" in args.parts:
-        result["memory"] = memory(args.out, args.finish)
-        print(json.dumps({"memory": result["memory"]}), flush=True)
+        part("memory", memory, args.out, args.finish)
     write_json(args.out / "stream.json", {"benchmark": "stream", "machine": machine(), "result": result})
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import write_7scenes, write_blender
+from conftest import requires_shared, shared_data, write_7scenes, write_blender
 from test_io import write_tum
 from voxfuse.cli.main import main
 from voxfuse.errors import VoxfuseError
@@ -63,7 +63,7 @@ def test_index_and_lazy_frames_match_the_full_loader(tmp_path, nerfstudio_dir, f
         np.testing.assert_allclose(ix.timestamps, cap.timestamps)
     for k in range(cap.n_frames):
         rgb, depth, mask = ix.load_frame(k)
-        np.testing.assert_array_equal(rgb, cap.images[k])
+        np.testing.assert_allclose(rgb, cap.images[k], rtol=0, atol=0.5 / 255 + 1e-6)  # uint8 box filter, rounded
         if cap.depths is not None:
             np.testing.assert_array_equal(depth, cap.depths[k])
         else:
@@ -324,3 +324,58 @@ def test_ctrl_c_saves_the_map_so_far_as_a_valid_run(tmp_path, nerfstudio_dir):
     scene, cfg, _ = load_run(tmp_path / "run")
     assert cfg.capture == "" and scene.field.shape == tuple(summary["grid_shape"])
 
+
+
+class FakeViewer:
+    """Records what the stream shows (the real one is voxfuse.viewer.Viewer, tested with a browser)."""
+
+    def __init__(self, scene):
+        self.scenes, self.history, self.cameras, self.closed = [scene], [], [], False
+
+    def update_scene(self, scene):
+        self.scenes.append(scene)
+
+    def add_history(self, points):
+        self.history = list(points)
+
+    def set_cameras(self, intrinsics, world_from_cam, height, width):
+        self.cameras.append(len(world_from_cam))
+
+    def close(self):
+        self.closed = True
+
+
+def test_the_viewer_is_shown_the_map_while_it_is_built(tmp_path, nerfstudio_dir):
+    made = []
+    s = run_stream(CaptureReplay(nerfstudio_dir, rate=None), preset("tiny"), tmp_path / "run",
+                   scfg=StreamConfig(finish_seconds=0.5, viewer_every_s=0.0), quiet=True,
+                   viewer_factory=lambda scene: made.append(FakeViewer(scene)) or made[-1])
+    assert len(made) == 1 and made[0].closed
+    viewer = made[0]
+    assert len(viewer.scenes) >= 2 and viewer.cameras and viewer.cameras[-1] == s["keyframes"]
+    assert viewer.cameras == sorted(set(viewer.cameras))  # frusta redrawn only when keyframes were added
+
+
+@requires_shared("rgbd_7scenes_redkitchen")
+def test_online_tracking_follows_the_batch_tracker_frame_by_frame():
+    """--poses track applies voxfuse.poses.tracker one frame at a time: the same poses as the batch
+    tracker on the first 20 redkitchen frames (up to Open3D's parallel reductions), within 5 cm of
+    the ground truth."""
+    import dataclasses
+
+    from voxfuse.online.tracking import OdometryTracking
+    from voxfuse.poses.tracker import track
+
+    folder, n = shared_data("rgbd_7scenes_redkitchen"), 20
+    replay = CaptureReplay(folder, None, 4, rate=None, fps=15.0, max_frames=n)
+    online = OdometryTracking(replay)
+    results = [online.track(e) for e in replay if isinstance(e, Frame)]
+    cap = load_capture(folder, None, 4)
+    cap = dataclasses.replace(cap, images=cap.images[:n], depths=cap.depths[:n], world_from_cam=cap.world_from_cam[:n],
+                              intrinsics=cap.intrinsics[:n], frame_names=cap.frame_names[:n],
+                              splits={"train": np.arange(n), "test": np.arange(n)})
+    batch = track(cap, fps=15.0)
+    assert [r.status for r in results] == [f.status for f in batch.frames] == ["tracked"] * n
+    poses = np.stack([r.world_from_cam for r in results])
+    np.testing.assert_allclose(poses, batch.world_from_cam, atol=5e-3)
+    assert np.linalg.norm(poses[:, :3, 3] - cap.world_from_cam[:, :3, 3], axis=1).max() < 0.05

@@ -127,7 +127,11 @@ def run(args) -> int:
     try:
         s = run_stream(source, cfg, args.out, tracker, mcfg, kcfg, scfg, bbox, _viewer_factory(args), args.quiet)
     except KeyboardInterrupt:
-        print(f"interrupted: the map so far is saved in {args.out} (a valid run; see stream_summary.json)", file=sys.stderr)
+        if (args.out / "checkpoint.pt").is_file():
+            print(f"interrupted: the map so far is saved in {args.out} (a valid run; see stream_summary.json)", file=sys.stderr)
+        else:
+            print(f"interrupted before the first keyframe: no map to save (see {args.out / 'stream_summary.json'})",
+                  file=sys.stderr)
         return 130
     if s["keyframes"] == 0:
         raise VoxfuseError(f"{args.capture}: no frame became a keyframe (no frame could be posed and mapped); no map written")

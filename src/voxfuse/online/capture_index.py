@@ -98,8 +98,7 @@ class CaptureIndex:
         :class:`VoxfuseError` naming the file when it is missing, unreadable or of another size."""
         f = self.files[k]
         w, h = self.raw_size
-        rgb = read_rgb(f.rgb, background=self.background)
-        _check_size(f.rgb, rgb.shape[:2], (h, w))
+        rgb = read_rgb_downscaled(f.rgb, self.downscale, (w, h), self.background)
         depth = mask = None
         if f.depth is not None:
             depth = read_depth(f.depth, self.depth_scale, self.depth_invalid)
@@ -109,7 +108,31 @@ class CaptureIndex:
             mask = read_mask(f.mask)
             _check_size(f.mask, mask.shape, (h, w))
             mask = downscale_depth(mask, self.downscale)
-        return downscale_image(rgb, self.downscale), depth, mask
+        return rgb, depth, mask
+
+
+def read_rgb_downscaled(path: Path, factor: int, size: tuple[int, int], background=None) -> np.ndarray:
+    """The image at ``path`` (expected ``size`` = (width, height)) box-filtered by ``factor``, as
+    float32 ``[H / factor, W / factor, 3]`` in [0, 1].
+
+    8-bit RGB files are reduced by PIL in uint8 (``Image.reduce``: the mean of each
+    ``factor x factor`` block, rounded), then scaled by 1/255: a few times faster than the loaders'
+    :func:`read_rgb` + :func:`downscale_image` (float mean of the block), which it matches within
+    half a grey level (0.5 / 255; tested). Other files (alpha, 16-bit) and ``factor`` 1 take that
+    reference path."""
+    if factor > 1:
+        try:
+            with Image.open(path) as img:
+                if img.mode == "RGB" and "transparency" not in img.info:
+                    _check_size(path, img.size[::-1], size[::-1])
+                    img.load()
+                    small = img.crop((0, 0, size[0] // factor * factor, size[1] // factor * factor)).reduce(factor)
+                    return np.asarray(small, np.float32) / np.float32(255.0)
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+            pass  # the reference reader names the problem
+    rgb = read_rgb(path, background=background)
+    _check_size(path, rgb.shape[:2], size[::-1])
+    return downscale_image(rgb, factor)
 
 
 def _check_size(path: Path, got: tuple[int, int], want: tuple[int, int]) -> None:

@@ -304,16 +304,19 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
     thread = threading.Thread(target=tracking.run, name="voxfuse-tracking", daemon=True)
     thread.start()
     restore_priority = lower_thread_priority(scfg.mapping_nice)
-    compile_seconds = compile_kernels(warmup_capture(has_depth, has_mask), cfg)
-    _set_threads(scfg.torch_threads)
     mapper = Mapper(cfg, mcfg, source.height, source.width, has_depth, has_mask,
                     None if index is None else index.background, bbox)
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(0.001)  # hand the GIL to tracking quickly between mapping's Python steps
-    stream_t0 = time.perf_counter()
     loop = _MappingLoop(mapper, shared, cfg, scfg, run_dir, log, viewer_factory)
+    switch = sys.getswitchinterval()
     interrupted = False
+    compile_seconds = 0.0
+    stream_t0 = time.perf_counter()
     try:
+        compile_seconds = compile_kernels(warmup_capture(has_depth, has_mask), cfg)
+        _set_threads(scfg.torch_threads)
+        sys.setswitchinterval(0.001)  # hand the GIL to tracking quickly between mapping's Python steps
+        stream_t0 = time.perf_counter()
+        loop.t0 = stream_t0
         shared.go.set()
         loop.run_stream()
         stream_seconds = time.perf_counter() - stream_t0
