@@ -68,6 +68,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--voxel-size", type=float, default=od.voxel_size, metavar="M",
                    help="TSDF voxel of the model (m)")
     p.add_argument("--depth-max", type=float, default=od.depth_max, metavar="M", help="ignore depth beyond this (m)")
+    p.add_argument("--integrate-all", action="store_true",
+                   help="fuse every tracked frame into the model, not only keyframes (slower, slightly more accurate)")
     p.add_argument("--imu-noise", default=d.imu_noise, help="IMU noise densities to assume (voxfuse.sensors presets)")
     p.add_argument("--imu-from-cam", type=Path, metavar="MATRIX.txt",
                    help="the camera-IMU extrinsic imu_from_cam (4x4 or 3x3 text matrix) for captures that do not "
@@ -92,7 +94,7 @@ def read_extrinsic(path: Path) -> np.ndarray:
 
 def tracker_config(args) -> TrackerConfig:
     odo = dataclasses.replace(OdometryConfig(), method=args.method, voxel_size=args.voxel_size, depth_max=args.depth_max)
-    return dataclasses.replace(TrackerConfig(), odometry=odo, imu_noise=args.imu_noise)
+    return dataclasses.replace(TrackerConfig(), odometry=odo, imu_noise=args.imu_noise, integrate_all=args.integrate_all)
 
 
 def _imu_keys(capture_path: Path, fmt: str, result: TrackResult, capture) -> dict:

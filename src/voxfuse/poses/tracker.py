@@ -69,10 +69,14 @@ class TrackerConfig:
 
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     reference: str = "model"  # model: the TSDF ray-cast from the keyframe; keyframe: the keyframe's own RGB-D
-    keyframe_translation: float = 0.10
-    keyframe_rotation_deg: float = 10.0
+    # Keyframe spacing, measured on 7-Scenes redkitchen (ATE without IMU): 5 cm / 5 deg 2.93 cm,
+    # 10 cm / 10 deg 2.72 cm, 15 cm / 15 deg 2.60 cm, 20 cm / 20 deg 2.58 cm, 30 cm / 30 deg 2.72 cm.
+    keyframe_translation: float = 0.15
+    keyframe_rotation_deg: float = 15.0
     keyframe_min_overlap: float = 0.5
-    integrate_all: bool = True  # fuse every accepted frame, not only keyframes
+    # Fuse every accepted frame, not only keyframes: measured on redkitchen 2.63 cm at 18 frames/s
+    # against 2.73 cm at 28 frames/s for keyframes only (busy machine).
+    integrate_all: bool = False
     relocalise_iterations: tuple[int, ...] = (20, 10, 5)
     imu_noise: str = "euroc"  # noise densities assumed for the IMU (voxfuse.sensors.imu_noise presets)
     #: Visual information = Open3D's point-to-plane sum J^T J (per m^2) times this; the pixels'
