@@ -162,7 +162,7 @@ def main() -> None:
         fit = run_measured(["train", str(data), "--downscale", "4", "--max-seconds", "120", "--out", str(run), "--quiet"])
     results = {"load_average_before": os.getloadavg(), "render_only_before": direct_render_times(run)}
     print(f"render_view alone: {results['render_only_before']}")
-    for size, threads in ((256, 1), (256, 2), (256, None), (None, None)):
+    for size, threads in ((256, 1), (256, 2), (None, 1)):
         r = measure(run, size, threads, args.drag_seconds, args.stops)
         results[f"{'fixed_256' if size else 'adaptive'}_threads_{threads or 'auto'}"] = r
         print(f"moving at {r['moving_size']}, threads {r['render_threads']}: {r['moving_frames_per_s']} frames/s in the browser "

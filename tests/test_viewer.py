@@ -42,7 +42,6 @@ from voxfuse.viewer.network import check_host, check_port_free, is_loopback
 from voxfuse.viewer.resolution import MovingResolution
 from voxfuse.viewer.server import _View, pick_frame, render_in_bands
 from voxfuse.viewer.shading import depth_range, normals_from_depth, shade
-from voxfuse.viewer.threads import ThreadChooser
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -234,23 +233,6 @@ def test_frames_are_small_while_moving_full_when_still_and_shared_fairly():
     a.version, a.moved_at = 4, 10.2
     assert pick([a, b], 10.25) == ("b", True, None)
     assert pick([_View(client=None)], 1.0) == (None, False, None)  # no camera yet
-
-
-def test_thread_chooser_uses_the_cheapest_count_and_keeps_measuring():
-    chooser = ThreadChooser([1, 2], explore_every=5)
-    assert chooser.best() == 1
-    first = chooser.choose()
-    chooser.record(first, 0.2, 10000)  # 1 thread: 2e-5 s per pixel
-    second = chooser.choose()
-    assert (first, second) == (1, 2)  # every count is tried once
-    chooser.record(2, 0.6, 10000)  # 2 threads: 6e-5 s per pixel (a busy machine)
-    picks = [chooser.choose() for _ in range(10)]
-    assert picks.count(2) == 2 and picks.count(1) == 8  # every 5th call re-measures 2 threads
-    assert chooser.best() == 1
-    chooser.record(2, 0.01, 10000)
-    chooser.record(2, 0.01, 10000)  # the machine got quiet: 2 threads are now cheaper
-    assert chooser.best() == 2
-    assert ThreadChooser([2]).best() == 2
 
 
 # binding ----------------------------------------------------------------------------------------

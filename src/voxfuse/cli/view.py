@@ -31,9 +31,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--moving-size", type=int, metavar="PX",
                    help="long side in pixels of the frames rendered while the camera moves (default: adapted so "
                    "that a frame takes about 0.1 s)")
-    p.add_argument("--threads", type=int, metavar="N",
-                   help="CPU threads for rendering (default: whichever count renders fastest, measured while "
-                   "the camera moves: on a busy machine one thread beats two)")
+    p.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="CPU threads for rendering (default 1: measured faster than 2 on a busy 2-core machine, "
+                   "and it leaves a core to the browser; try 2 on an idle machine)")
     p.set_defaults(run=run)
 
 
@@ -42,7 +42,7 @@ def run(args) -> int:
 
     if not 0 <= args.port <= 65535:
         raise VoxfuseError(f"--port {args.port}: not a TCP port (0-65535)")
-    if args.threads is not None and args.threads < 1:
+    if args.threads < 1:
         raise VoxfuseError(f"--threads {args.threads}: expected at least 1")
     for flag, value in (("--full-size", args.full_size), ("--moving-size", args.moving_size)):
         if value is not None and not 16 <= value <= 4096:

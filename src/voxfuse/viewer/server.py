@@ -30,6 +30,7 @@ import time
 import traceback
 from collections import deque
 
+import numba
 import numpy as np
 import torch
 import viser
@@ -40,7 +41,6 @@ from .cameras import opencv_camera, up_direction, vertical_fov, viser_pose
 from .network import LOCAL_HOST, check_host, check_port_free
 from .resolution import MovingResolution
 from .shading import MODES, depth_range, shade
-from .threads import ThreadChooser, use_threads
 
 #: Rays per band of a full-quality frame: between bands the render checks whether the camera moved.
 BAND_RAYS = 16384
@@ -96,13 +96,18 @@ class Viewer:
     ``host`` must be a loopback address unless ``allow_remote`` (the CLI sets it when ``--host``
     is given). ``port=0`` takes any free port (see :attr:`port`). ``moving_size`` fixes the long
     side of frames rendered while the camera moves; by default it adapts to ``target_frame_s``.
-    ``render_threads`` fixes the torch and numba threads of the render thread (only that thread's);
-    by default :class:`ThreadChooser` measures which count, up to torch's, renders fastest now.
+    ``render_threads`` sets the torch and numba threads of the render thread (only that thread's:
+    both libraries keep the count per thread, so a training loop in the same process keeps its
+    own). One by default: on the shared 2-core machine one thread rendered lego frames 3-4x faster
+    than two (256x256: 0.8-1.2 s against 3.1-4.2 s; 128x128: 0.18 s against 0.56-0.79 s), whose
+    parallel regions wait for both cores; and it leaves a core to training and to the browser.
+    Measuring the faster count while running was tried and was worse (frames of different sizes
+    and a noisy machine make the per-pixel costs incomparable).
     """
 
     def __init__(self, scene: FittedScene, *, host: str = LOCAL_HOST, port: int = 8080, allow_remote: bool = False,
                  full_size: int = 400, moving_size: int | None = None, target_frame_s: float = 0.1,
-                 still_s: float = 0.1, render_threads: int | None = None, label: str = "voxfuse"):
+                 still_s: float = 0.1, render_threads: int = 1, label: str = "voxfuse"):
         check_host(host, allow_remote)
         check_port_free(host, port)
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner
@@ -115,7 +120,7 @@ class Viewer:
         self.port = self._server.get_port()
         self.full_size = int(full_size)
         self.still_s = float(still_s)
-        self.threads = ThreadChooser([render_threads] if render_threads else range(1, torch.get_num_threads() + 1))
+        self.render_threads = int(render_threads)
         self.resolution = MovingResolution(target_frame_s, max_side=self.full_size, fixed=moving_size)
         self.frames: deque[FrameRecord] = deque(maxlen=10000)
         self.last_image: np.ndarray | None = None
@@ -338,6 +343,8 @@ class Viewer:
 
     # rendering (the render thread) ---------------------------------------------------------------
     def _render_loop(self) -> None:
+        torch.set_num_threads(self.render_threads)  # both per thread: the caller's threads keep theirs
+        numba.set_num_threads(min(self.render_threads, numba.config.NUMBA_NUM_THREADS))
         while True:
             with self._cond:
                 if self._closed:
@@ -368,8 +375,6 @@ class Viewer:
         position, wxyz, fov, aspect = job.camera
         side = self.full_size if job.full else self.resolution.long_side(aspect)
         intr, pose, height, width = opencv_camera(position, wxyz, fov, aspect, side)
-        threads = self.threads.best() if job.full else self.threads.choose()
-        use_threads(threads)  # this thread only: a training loop in the same process keeps its own
         t0 = time.perf_counter()
         threshold = FULL_WEIGHT_THRESHOLD if job.full else MOVING_WEIGHT_THRESHOLD
         if scene.settings.weight_threshold < threshold:
@@ -390,8 +395,6 @@ class Viewer:
             self.frames.append(FrameRecord(sent, height, width, job.full, seconds, mode, intr, pose))
             self.last_image = image
         self.resolution.record(seconds, height * width)
-        if not job.full:  # full frames skip fewer samples: their cost per pixel is not comparable
-            self.threads.record(threads, seconds, height * width)
         self._show_status(height, width, seconds, job.full)
 
     def _show_status(self, height: int, width: int, seconds: float, full: bool) -> None:
