@@ -312,6 +312,24 @@ def test_cli_serves_the_viewer_on_loopback_until_ctrl_c(run_dir):
     assert "cameras not shown" not in err  # the capture's cameras were found and drawn
 
 
+def test_cameras_are_added_incrementally_and_thinned(scene):
+    poses = np.stack([look_at_pose(np.array([np.cos(a), np.sin(a), 0.5]) * 3, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+                      for a in np.linspace(0, 2 * np.pi, 700)])
+    intr = np.array([30.0, 30.0, 16.0, 16.0])
+    with Viewer(scene, port=0) as viewer:
+        viewer.set_cameras(intr, poses[:5], 32, 32)
+        kept = {k: viewer._frusta[k][0] for k in range(5)}
+        viewer.set_cameras(intr, poses[:8], 32, 32)  # a stream's keyframes grow: the first five stay
+        assert viewer.camera_frames == list(range(8))
+        assert all(viewer._frusta[k][0] is handle for k, handle in kept.items())
+        moved = poses[:8].copy()
+        moved[2, 0, 3] += 0.5  # a refined pose is redrawn
+        viewer.set_cameras(intr, moved, 32, 32)
+        assert viewer._frusta[2][0] is not kept[2] and viewer._frusta[1][0] is kept[1]
+        viewer.set_cameras(intr, poses, 32, 32)  # 700 cameras: every 3rd
+        assert viewer.camera_frames == list(range(0, 700, 3))
+
+
 # the browser ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def chromium():

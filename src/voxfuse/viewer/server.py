@@ -132,7 +132,9 @@ class Viewer:
         self._cond = threading.Condition()
         self._closed = False
         self._status_at = 0.0
-        self._camera_handles: list = []
+        self._frusta: dict[int, tuple] = {}  # frame index -> (frustum handle, world_from_cam)
+        self._trajectory = None
+        self._frustum_scale: float | None = None
         self._build_gui()
         self._place_initial_camera(None, None, None)
         self._server.on_client_connect(self._on_connect)
@@ -174,9 +176,10 @@ class Viewer:
         self._curves_note.visible = False
 
     def set_cameras(self, intrinsics, world_from_cam, height: int, width: int) -> None:
-        """Draw the capture's cameras as frusta (at most ``MAX_FRUSTA``, evenly chosen) and their
-        positions, in order, as a polyline; make the cameras' mean up the scene's up and open new
-        browsers at the first camera."""
+        """Draw cameras as frusta (every ``ceil(n / MAX_FRUSTA)``-th one) and their positions, in
+        order, as a polyline. Calls with a growing set (a stream's keyframes) only add what is new.
+        The first call also makes the cameras' mean up the scene's up and opens new browsers at the
+        first camera."""
         intrinsics = np.asarray(intrinsics, np.float64).reshape(-1, 4)
         poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
         if len(poses) == 0:
@@ -184,27 +187,44 @@ class Viewer:
         if len(intrinsics) == 1:
             intrinsics = np.repeat(intrinsics, len(poses), 0)
         centres = poses[:, :3, 3]
-        lo, hi = self._scene.field.lo, self._scene.field.hi
-        extent = max(float(np.linalg.norm(hi - lo)), float(np.linalg.norm(centres.max(0) - centres.min(0))))
-        scale = 0.04 * extent
-        scene = self._server.scene
-        for handle in self._camera_handles:
-            handle.remove()
-        self._camera_handles = []
+        first = self._frustum_scale is None
+        if first:
+            lo, hi = self._scene.field.lo, self._scene.field.hi
+            spread = float(np.linalg.norm(centres.max(0) - centres.min(0)))
+            self._frustum_scale = 0.04 * max(float(np.linalg.norm(hi - lo)), spread)
         visible = self._cameras_input.value
-        for k in np.unique(np.linspace(0, len(poses) - 1, min(len(poses), MAX_FRUSTA)).round().astype(int)):
+        scene = self._server.scene
+        wanted = range(0, len(poses), -(-len(poses) // MAX_FRUSTA))
+        for k in list(self._frusta):
+            handle, pose = self._frusta[k]
+            if k not in wanted or not np.allclose(pose, poses[k]):
+                handle.remove()
+                del self._frusta[k]
+        for k in wanted:
+            if k in self._frusta:
+                continue
             wxyz, pos = viser_pose(poses[k])
-            self._camera_handles.append(scene.add_camera_frustum(
+            handle = scene.add_camera_frustum(
                 f"/cameras/frame_{k:05d}", fov=vertical_fov(intrinsics[k], height), aspect=width / height,
-                scale=scale, thickness=1.5, thickness_units="screen", color=(40, 90, 200), wxyz=wxyz, position=pos,
-                visible=visible))
+                scale=self._frustum_scale, thickness=1.5, thickness_units="screen", color=(40, 90, 200),
+                wxyz=wxyz, position=pos, visible=visible)
+            self._frusta[k] = (handle, poses[k].copy())
+        if self._trajectory is not None:
+            self._trajectory.remove()
+            self._trajectory = None
         if len(poses) > 1:
             segments = np.stack([centres[:-1], centres[1:]], 1)
-            self._camera_handles.append(scene.add_line_segments(
-                "/cameras/trajectory", segments, (230, 120, 20), thickness=2.0, thickness_units="screen", visible=visible))
-        up = up_direction(poses)
-        scene.set_up_direction(up)
-        self._place_initial_camera(poses[0], vertical_fov(intrinsics[0], height), up)
+            self._trajectory = scene.add_line_segments("/cameras/trajectory", segments, (230, 120, 20), thickness=2.0,
+                                                       thickness_units="screen", visible=visible)
+        if first:
+            up = up_direction(poses)
+            scene.set_up_direction(up)
+            self._place_initial_camera(poses[0], vertical_fov(intrinsics[0], height), up)
+
+    @property
+    def camera_frames(self) -> list[int]:
+        """Indices (into the last ``set_cameras`` call) of the cameras drawn as frusta."""
+        return sorted(self._frusta)
 
     def set_mode(self, mode: str) -> None:
         """Show ``rgb``, ``depth``, ``opacity`` or ``normal`` (see :mod:`.shading`)."""
@@ -230,7 +250,8 @@ class Viewer:
 
     def set_cameras_visible(self, visible: bool) -> None:
         """Show or hide the capture's frusta and trajectory."""
-        for handle in self._camera_handles:
+        handles = [h for h, _ in self._frusta.values()] + ([self._trajectory] if self._trajectory is not None else [])
+        for handle in handles:
             handle.visible = bool(visible)
         if self._cameras_input.value != visible:
             self._cameras_input.value = visible
