@@ -52,7 +52,8 @@ def run(args) -> int:
                     full_size=args.full_size, moving_size=args.moving_size, render_threads=args.threads)
     try:
         viewer.add_history(_history(args.run_dir, state))
-        print(f"viewer of {args.run_dir} at {viewer.url} (Ctrl-C to stop)", flush=True)
+        where = " (every interface of this machine)" if args.host in ("0.0.0.0", "::") else ""
+        print(f"viewer of {args.run_dir} at {viewer.url}{where} (Ctrl-C to stop)", flush=True)
         try:
             capture = capture_of_run(cfg)
             viewer.set_cameras(capture.intrinsics, capture.world_from_cam, capture.height, capture.width)
