@@ -15,8 +15,9 @@ Cases (each with and without inertial data):
 * Peak memory (RSS of the ``voxfuse track`` process) <= 4 GB everywhere.
 
 ATE: RMSE of the camera positions after a rigid SE(3) (Umeyama) alignment of the estimate onto the
-ground truth (``voxfuse.evaluation.trajectory.trajectory_errors``, evo), over the frames in
-``trajectory.txt`` (lost frames are not in it; their count is reported). The anchor is Open3D's
+ground truth (``voxfuse.evaluation.trajectory.trajectory_errors``, evo), over every frame of
+``DIR/transforms.json`` (lost frames at their motion-model guess); ``ate_cm_not_lost`` scores only
+the frames of ``trajectory.txt``. The anchor is Open3D's
 multi-scale hybrid RGB-D odometry from each frame to the previous one on the same frames at the
 same resolution, chained from the first ground-truth pose (``voxfuse.poses.odometry.frame_to_frame_odometry``).
 Timings are wall-clock on a shared machine: other jobs run at the same time (the load average is
@@ -30,6 +31,7 @@ import json
 import os
 import shutil
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -37,7 +39,7 @@ import numpy as np
 import open3d as o3d
 from _common import SHARED_DATA, VOXFUSE, machine, require, write_json
 
-from voxfuse.evaluation.trajectory import trajectory_errors
+from voxfuse.evaluation.trajectory import read_transforms_json, trajectory_errors
 from voxfuse.io import load_capture
 from voxfuse.io.tum import read_tum_trajectory
 from voxfuse.poses.odometry import frame_to_frame_odometry
@@ -49,9 +51,11 @@ CHAIRS = ["341c9b0583d31770492d9da2668ec34c", "341fcdd8a40a2612456cbf78e1e89022"
 def run_voxfuse(args: list[str], ok_codes=(0,)) -> dict:
     """Run ``voxfuse ARGS`` as a child; wall seconds, peak RSS (MB) and the exit code."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen(VOXFUSE + args, stderr=subprocess.PIPE, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
-    stderr = proc.stderr.read()
+    with tempfile.TemporaryFile("w+") as err:  # a file, not a pipe: a full pipe would block the child
+        proc = subprocess.Popen(VOXFUSE + args, stderr=err, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        err.seek(0)
+        stderr = err.read()
     code = os.waitstatus_to_exitcode(status)
     if code not in ok_codes:
         raise SystemExit(f"voxfuse {' '.join(args)} failed with exit code {code}:\n{stderr[-2000:]}")
@@ -80,20 +84,15 @@ def tracked(capture_path: Path, out: Path, gt_times, gt_poses, extra: list[str])
     shutil.rmtree(out, ignore_errors=True)
     run = run_voxfuse(["track", str(capture_path), "--out", str(out)] + extra, ok_codes=(0, 1))
     status = json.loads((out / "track_status.json").read_text())
-    times, poses = read_tum_trajectory(out / "trajectory.txt")
-    row = {**ate(times, poses, gt_times, gt_poses), **status["counts"],
+    # Every frame, lost ones at their motion-model guess (transforms.json holds them all) ...
+    row = {**ate(gt_times, read_transforms_json(out / "transforms.json")[1], gt_times, gt_poses), **status["counts"],
            "frames_per_second": status["frames_per_second"], "tracking_s": status["tracking_seconds"],
            "command_wall_s": run["wall_s"], "peak_rss_mb": run["peak_rss_mb"], "exit_code": run["exit_code"],
-           "imu": status["imu"], "timings_s": status["timings_s"]}
-    if status["counts"]["lost"]:  # also score every frame, lost ones at their motion-model guess
-        est = load_transforms_poses(out / "transforms.json")
-        row["ate_cm_all_frames"] = ate(gt_times, est, gt_times, gt_poses)["ate_cm"]
+           "imu": status["imu"], "timings_s": status["timings_s"], "lost_from": status["lost"][:3]}
+    # ... and the frames of trajectory.txt only (the lost ones left out), when there are enough.
+    times, poses = read_tum_trajectory(out / "trajectory.txt")
+    row["ate_cm_not_lost"] = ate(times, poses, gt_times, gt_poses)["ate_cm"] if len(times) >= 3 else None
     return row
-
-
-def load_transforms_poses(path: Path) -> np.ndarray:
-    from voxfuse.evaluation.trajectory import read_transforms_json
-    return read_transforms_json(path)[1]
 
 
 def sevenscenes(out: Path) -> dict:
@@ -167,7 +166,7 @@ def main() -> None:
         for method, row in rows.items():
             if isinstance(row, dict):
                 cols = {k: row[k] for k in ("ate_cm", "ate_percent_of_path", "frames_per_second", "command_wall_s",
-                                             "peak_rss_mb", "tracked", "imu-only", "lost", "ate_cm_all_frames") if k in row}
+                                             "peak_rss_mb", "tracked", "imu-only", "lost", "ate_cm_not_lost") if k in row}
                 print(f"{case:28s} {method:30s} {json.dumps(cols)}")
     write_json(args.out.parent / "tracking.json", {"benchmark": "tracking", "machine": machine(), "results": results})
 

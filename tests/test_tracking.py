@@ -26,7 +26,7 @@ from voxfuse.io.tum import read_tum_trajectory
 from voxfuse.poses.odometry import (LocalModel, OdometryConfig, align, constrained_directions, count_valid_depth,
                                     image_array, point_to_plane_information, pyramid_levels, rgbd_image)
 from voxfuse.poses.tracker import (TrackerConfig, _right_information, _to_imu_information, constant_velocity,
-                                   rotation_angle_deg, track)
+                                   motion_model, rotation_angle_deg, track)
 from voxfuse.sim import procedural
 from voxfuse.sim.simulate import default_imu_from_cam
 from voxfuse.sim.trajectory import Attached, Trajectory, imu_readings
@@ -122,6 +122,18 @@ def test_constant_velocity_extrapolates_the_last_motion():
     expected = b @ gtsam.Pose3.Expmap(2 * gtsam.Pose3.Logmap(gtsam.Pose3(b))).matrix()
     assert np.allclose(c, expected)
     assert rotation_angle_deg(c) == pytest.approx(np.degrees(0.3))
+
+
+def test_motion_model_extrapolates_from_good_frames_then_holds():
+    poses = [np.eye(4) for _ in range(6)]
+    for k, x in enumerate([0.0, 1.0, 9.0, 9.0, 9.0, 9.0]):
+        poses[k][0, 3] = x
+    times = np.arange(7.0)
+    good = [True, True, False, False, False, False]  # frames 2.. lost (their guesses are ignored)
+    assert motion_model(poses, times, good, 2, extrapolate=3)[0, 3] == pytest.approx(2.0)
+    assert motion_model(poses, times, good, 4, extrapolate=3)[0, 3] == pytest.approx(4.0)
+    assert motion_model(poses, times, good, 6, extrapolate=3)[0, 3] == pytest.approx(1.0)  # held at frame 1
+    assert motion_model(poses, times, [True] + [False] * 5, 3, extrapolate=3)[0, 3] == 0.0  # one good frame
 
 
 def test_visual_factor_frames_reproduce_the_measured_camera_pose():

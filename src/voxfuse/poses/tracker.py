@@ -4,8 +4,7 @@ Per frame ``k`` (time ``t_k``):
 
 1. **Predict** the pose: from the IMU state when the IMU has a gyroscope (gtsam preintegration of
    ``[t_{k-1}, t_k]`` applied to the fused pose, velocity and bias of frame ``k-1``), else by
-   constant velocity ``T_k = T_{k-1} Exp(xi (t_k - t_{k-1}) / (t_{k-1} - t_{k-2}))``,
-   ``xi = Log(T_{k-2}^-1 T_{k-1})``.
+   constant velocity from the last two frames that were not lost (:func:`motion_model`).
 2. **Align** the frame to the model (:mod:`voxfuse.poses.odometry`): to the current keyframe's
    model image (the fused TSDF ray-cast from the keyframe's pose); right after a frame that was not
    tracked, or when the prediction has moved a keyframe's distance from it, to a fresh ray cast of
@@ -78,6 +77,7 @@ class TrackerConfig:
     # against 2.73 cm at 28 frames/s for keyframes only (busy machine).
     integrate_all: bool = False
     relocalise_iterations: tuple[int, ...] = (20, 10, 5)
+    lost_extrapolation: int = 3  # lost frames the constant-velocity guess runs on before it holds
     imu_noise: str = "euroc"  # noise densities assumed for the IMU (voxfuse.sensors.imu_noise presets)
     #: Visual information = Open3D's point-to-plane sum J^T J (per m^2) times this; the pixels'
     #: residuals are not independent (calibration of the depth, the model's own error), so each
@@ -171,6 +171,20 @@ def constant_velocity(prev2: np.ndarray, prev1: np.ndarray, dt_prev: float, dt_n
     step = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(prev2) @ prev1))
     ratio = dt_next / dt_prev if dt_prev > 0 else 1.0
     return prev1 @ gtsam.Pose3.Expmap(step * ratio).matrix()
+
+
+def motion_model(poses: list[np.ndarray], times: np.ndarray, good: list[bool], k: int, extrapolate: int) -> np.ndarray:
+    """Predicted pose of frame ``k`` without a gyroscope: constant velocity from the last two good
+    (not lost) frames ``i < j``, ``T_j Exp(Log(T_i^-1 T_j) (t_k - t_j) / (t_j - t_i))``, for at most
+    ``extrapolate`` frames past ``j``; after that the last good pose itself (a lost camera is looked
+    for where it was last seen, not carried off by a stale velocity). Example: good frames at
+    x = 0 and x = 1 (1 s apart) predict x = 2 one second later."""
+    good_idx = [i for i in range(k) if good[i]]
+    j = good_idx[-1]
+    if len(good_idx) < 2 or k - j > extrapolate + 1:
+        return poses[j]
+    i = good_idx[-2]
+    return constant_velocity(poses[i], poses[j], times[j] - times[i], times[k] - times[j])
 
 
 def _right_information(info_left: np.ndarray, ref_from_cam: np.ndarray) -> np.ndarray:
@@ -450,8 +464,7 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
         t0 = time.perf_counter()
         prediction = graph.predict(float(times[k])) if graph is not None else None
         if prediction is None:
-            prediction = poses[-1] if k == 1 else constant_velocity(poses[-2], poses[-1], times[k - 1] - times[k - 2],
-                                                                     times[k] - times[k - 1])
+            prediction = motion_model(poses, times, [r.status != "lost" for r in records], k, cfg.lost_extrapolation)
         depth = capture.depths[k]
         image = rgbd_image(capture.images[k], depth)
         n_valid = count_valid_depth(depth, ocfg)
