@@ -48,6 +48,12 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--refine-poses", action="store_true",
                    help="optimise a per-frame SE(3) correction of the training cameras with the field; writes "
                    "RUN/refined_transforms.json")
+    p.add_argument("--robust", action="store_true",
+                   help="robust measures for changing lighting, occluders and moving objects: per-frame appearance "
+                   "and a trimmed photometric loss (--appearance, --robust-trim 0.2)")
+    p.add_argument("--appearance", action="store_true", help="a per-frame affine colour map (lighting changes)")
+    p.add_argument("--robust-trim", type=float, metavar="Q",
+                   help="leave each batch's worst fraction Q of rays out of the photometric loss (0 = off)")
     p.add_argument("--view", action="store_true",
                    help="watch the fit in a web browser (the viewer of `voxfuse view`, updated every second; it "
                    "stays open after training until Ctrl-C)")
@@ -77,6 +83,13 @@ def resolve_config(args) -> RunConfig:
         train["masks"] = args.masks
     if args.refine_poses:
         train["refine_poses"] = True
+    if args.appearance or args.robust:
+        train["appearance"] = True
+    if args.robust_trim is not None or args.robust:
+        trim = 0.2 if args.robust_trim is None else args.robust_trim
+        if not 0 <= trim < 1:
+            raise VoxfuseError(f"--robust-trim {trim}: expected a fraction in [0, 1)")
+        train["robust_trim"] = trim
     if args.checkpoint_every is not None:
         train["checkpoint_every_s"] = args.checkpoint_every
     cfg.train = dataclasses.replace(cfg.train, **train)

@@ -50,6 +50,12 @@ class TrainConfig:
     seed: int = 0
     # Joint pose refinement: per-frame SE(3) corrections of the training cameras (rad, scene
     # units), from the first growth on; gyro_weight keeps relative rotations near the gyroscope's.
+    # Robust measures (training/robust.py; --robust turns on both): per-frame affine colour for
+    # lighting changes, and the fraction of each batch's worst rays left out of the photometric
+    # loss for occluders and moving objects. Not yet tuned on a validation split.
+    appearance: bool = False
+    lr_appearance: float = 5e-3
+    robust_trim: float = 0.0
     refine_poses: bool = False
     lr_poses: float = 2e-3
     gyro_weight: float = 1.0

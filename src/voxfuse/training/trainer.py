@@ -37,6 +37,7 @@ from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
 from .pose_refinement import GyroPrior, PoseCorrections
+from .robust import FrameAppearance, trimmed_photometric_loss
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
 MIN_OCCUPIED_CELLS = 27  # fewer occupied cells than this at a growth: the box is kept, not tightened
@@ -57,6 +58,7 @@ class TrainState:
     grown: int = 0
     history: list | None = None
     poses: PoseCorrections | None = None
+    appearance: FrameAppearance | None = None
     it_at_growth: int = 0
     notes: list | None = None  # warnings found during the fit (kept in the summary)
 
@@ -108,8 +110,9 @@ def initial_state(capture: Capture, cfg: RunConfig) -> TrainState:
     poses = None
     if cfg.train.refine_poses:
         poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses, gyro=GyroPrior.from_capture(capture, train_idx))
+    appearance = FrameAppearance(len(train_idx), cfg.train.lr_appearance) if cfg.train.appearance else None
     return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(cfg.train.seed),
-                      history=[], poses=poses, notes=[])
+                      history=[], poses=poses, appearance=appearance, notes=[])
 
 
 def state_dict(state: TrainState, cfg: RunConfig) -> dict:
@@ -130,6 +133,7 @@ def state_dict(state: TrainState, cfg: RunConfig) -> dict:
         "history": state.history,
         "notes": state.notes,
         "poses": None if state.poses is None else state.poses.state(),
+        "appearance": None if state.appearance is None else state.appearance.state(),
     }
 
 
@@ -150,8 +154,11 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
         train_idx = capture.splits["train"]
         poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses, saved.get("poses"),
                                 GyroPrior.from_capture(capture, train_idx))
+    appearance = None
+    if cfg.train.appearance:
+        appearance = FrameAppearance(len(capture.splits["train"]), cfg.train.lr_appearance, saved.get("appearance"))
     return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
-                      poses, saved.get("it_at_growth", 0), saved.get("notes", []))
+                      poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []))
 
 
 def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
@@ -231,8 +238,11 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     rays = data.rays(rows, pixels, poses)
     rgb_gt, depth_gt, mask_gt = data.targets(rows, pixels)
     out = render_rays(scene.field, rays, scene.occupancy, scene.background.rgb(), scene.settings, offsets)
-    mse = photometric_loss(out.rgb, rgb_gt)
-    loss = mse
+    rgb = out.rgb if state.appearance is None else state.appearance.apply(out.rgb, rows)
+    mse = photometric_loss(rgb, rgb_gt)
+    loss = trimmed_photometric_loss(rgb, rgb_gt, t.robust_trim) if t.robust_trim > 0 else mse
+    if state.appearance is not None:
+        loss = loss + state.appearance.penalty()
     if t.entropy_weight > 0:
         loss = loss + t.entropy_weight * opacity_entropy_loss(out.opacity)
     if mask_gt is not None:
@@ -257,6 +267,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     state.opt_dense.step()
     if state.poses is not None and state.grown:
         state.poses.step(lr_scale)
+    if state.appearance is not None:
+        state.appearance.step(lr_scale)
     return float(loss.detach()), float(mse.detach())
 
 
