@@ -27,14 +27,16 @@ def machine() -> dict:
 
 
 def run_measured(args: list[str]) -> dict:
-    """Run ``voxfuse ARGS``; return wall seconds and the child's peak RSS in MB."""
+    """Run ``voxfuse ARGS``; return wall seconds, the child's peak RSS in MB and the CPU seconds
+    (user + system, all its threads) it got."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(VOXFUSE + args)
     _, status, usage = os.wait4(proc.pid, 0)
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
         raise SystemExit(f"voxfuse {' '.join(args)} failed with exit code {code}")
-    return {"wall_s": round(time.perf_counter() - t0, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1)}
+    return {"wall_s": round(time.perf_counter() - t0, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
+            "cpu_s": round(usage.ru_utime + usage.ru_stime, 2)}
 
 
 def write_json(path: Path, data: dict) -> None:

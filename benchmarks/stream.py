@@ -4,8 +4,9 @@
    `--poses gt` and `--poses track`: keeps up? (frames_late, p95 tracking latency), then the map's
    held-out PSNR (target >= 22 dB) and depth MAE (target <= 4 cm) from `voxfuse eval`.
 2. A simulated handheld chair with IMU (30 Hz, 300 views = 10 s, Kinect depth noise, EuRoC IMU
-   noise): `stream --rate 1` against the offline fit of the same frames for the same wall time
-   (`voxfuse train --max-seconds`), F-score@1 % from `voxfuse eval-geometry` (target: within 0.05).
+   noise): `stream --rate 1` against the offline fit of the same frames (`voxfuse train
+   --max-seconds 120`, the chairs benchmark's budget), F-score@1 % from `voxfuse eval-geometry`
+   (target: within 0.05).
 3. Memory: peak RSS of a stream of 300 frames against 100 frames of redkitchen (target <= 1.5x).
 
 Every timing depends on what else the CPU runs: the script records the load average next to it.
@@ -37,21 +38,23 @@ def stream(capture: Path, run: Path, extra: list[str]) -> dict:
     measured = run_measured(["stream", str(capture), "--out", str(run), "--quiet"] + extra)
     summary = json.loads((run / "stream_summary.json").read_text())
     return {**{k: summary.get(k) for k in STREAM_KEYS}, "peak_rss_mb": measured["peak_rss_mb"],
+            "cpu_share_of_2_cores": round(measured["cpu_s"] / measured["wall_s"] / 2, 3),
             "load_average_before": before, "load_average_after": load_average()}
 
 
-def redkitchen(out: Path, poses: str, finish: float) -> dict:
+def redkitchen(out: Path, poses: str, finish: float, rate: str = "1") -> dict:
     data = require(SHARED_DATA / "rgbd_7scenes_redkitchen")
-    run = out / f"stream_redkitchen_{poses}"
-    row = stream(data, run, ["--downscale", "4", "--fps", "15", "--rate", "1", "--poses", poses,
+    run = out / (f"stream_redkitchen_{poses}" + ("" if rate == "1" else f"_rate{rate}"))
+    row = stream(data, run, ["--downscale", "4", "--fps", "15", "--rate", rate, "--poses", poses,
                              "--finish-seconds", str(finish)])
+    row["rate"] = rate
     run_measured(["eval", str(run)])
     m = json.loads((run / "metrics.json").read_text())
     row.update(psnr=round(m["psnr"], 3), depth_mae_m=round(m["depth_mae_m"], 4), n_test_images=m["n_images"])
     return row
 
 
-def chair(out: Path, poses: str, finish: float) -> dict:
+def chair(out: Path, poses: str, finish: float, offline_seconds: float) -> dict:
     mesh = SHARED_DATA / "shapenet_chairs" / CHAIR
     cap = out / "stream_chair_capture"
     if not (cap / "transforms.json").is_file():
@@ -62,12 +65,12 @@ def chair(out: Path, poses: str, finish: float) -> dict:
     run_measured(["eval-geometry", str(run), "--gt", str(cap)])
     g = json.loads((run / "geometry.json").read_text())
     offline = out / "stream_chair_offline"
-    shutil.rmtree(offline, ignore_errors=True)
-    budget = row["stream_seconds"] + row["finish_seconds"]  # the same wall time as the stream's mapping
-    run_measured(["train", str(cap), "--out", str(offline), "--max-seconds", f"{budget:.1f}", "--quiet"])
-    run_measured(["eval-geometry", str(offline), "--gt", str(cap)])
+    if not (offline / "geometry.json").is_file():  # one offline fit serves both pose modes
+        shutil.rmtree(offline, ignore_errors=True)
+        run_measured(["train", str(cap), "--out", str(offline), "--max-seconds", str(offline_seconds), "--quiet"])
+        run_measured(["eval-geometry", str(offline), "--gt", str(cap)])
     o = json.loads((offline / "geometry.json").read_text())
-    row.update(fscore=round(g["fscore"], 4), chamfer_l1=round(g["chamfer_l1"], 5), offline_seconds=round(budget, 1),
+    row.update(fscore=round(g["fscore"], 4), chamfer_l1=round(g["chamfer_l1"], 5), offline_seconds=offline_seconds,
                offline_fscore=round(o["fscore"], 4), offline_chamfer_l1=round(o["chamfer_l1"], 5),
                fscore_gap=round(o["fscore"] - g["fscore"], 4))
     return row
@@ -87,9 +90,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--out", type=Path, default=Path("bench_output"))
     p.add_argument("--finish", type=float, default=30.0, help="--finish-seconds of every stream")
+    p.add_argument("--offline-seconds", type=float, default=120.0, help="budget of the offline chair fit")
+    p.add_argument("--rate", default="1", help="replay rate of the redkitchen streams (1 = real time, the target)")
     p.add_argument("--parts", nargs="+", default=["redkitchen", "chair", "memory"], choices=["redkitchen", "chair", "memory"])
     p.add_argument("--poses", nargs="+", default=["gt", "track"], choices=["gt", "track"])
     args = p.parse_args()
+    if "chair" in args.parts:
+        shutil.rmtree(args.out / "stream_chair_offline", ignore_errors=True)
     result = {}
 
     def part(name, fn, *fn_args):
@@ -101,12 +108,14 @@ def main() -> None:
 
     for poses in args.poses:
         if "redkitchen" in args.parts:
-            part(f"redkitchen_{poses}", redkitchen, args.out, poses, args.finish)
+            part(f"redkitchen_{poses}" + ("" if args.rate == "1" else f"_rate{args.rate}"), redkitchen, args.out, poses,
+                 args.finish, args.rate)
         if "chair" in args.parts:
-            part(f"chair_{poses}", chair, args.out, poses, args.finish)
+            part(f"chair_{poses}", chair, args.out, poses, args.finish, args.offline_seconds)
     if "memory" in args.parts:
         part("memory", memory, args.out, args.finish)
-    write_json(args.out / "stream.json", {"benchmark": "stream", "machine": machine(), "result": result})
+    name = "stream.json" if args.rate == "1" else f"stream_rate{args.rate}.json"
+    write_json(args.out / name, {"benchmark": "stream", "machine": machine(), "result": result})
 
 
 if __name__ == "__main__":

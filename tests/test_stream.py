@@ -125,6 +125,12 @@ def test_replay_as_fast_as_consumed_and_rate_parsing(nerfstudio_dir):
     assert main(["stream", str(nerfstudio_dir), "--out", "unused", "--rate", "fast"]) == 2
 
 
+def test_tracking_a_capture_without_depth_is_refused(tmp_path, capsys):
+    folder = write_blender(tmp_path / "bl")
+    assert main(["stream", str(folder), "--out", str(tmp_path / "r"), "--rate", "max", "--poses", "track"]) == 2
+    assert "--poses track needs depth" in capsys.readouterr().err
+
+
 def test_imu_clock_that_does_not_overlap_the_frames_is_refused(nerfstudio_dir, capsys):
     add_timestamps_and_imu(nerfstudio_dir, imu_offset=1000.0)
     with pytest.raises(VoxfuseError, match="do not overlap"):
@@ -267,6 +273,8 @@ def test_a_short_stream_ends_as_a_run_that_eval_accepts(tmp_path, nerfstudio_dir
     assert len((run / "stream_trajectory.txt").read_text().splitlines()) == 25
     assert main(["eval", str(run)]) == 0
     assert json.loads((run / "metrics.json").read_text())["n_images"] == 3
+    assert main(["render", str(run), "--out", str(tmp_path / "orbit"), "--orbit", "1"]) == 0
+    assert main(["export", str(run), "--voxels", str(tmp_path / "occ.npz"), "--voxel-resolution", "16"]) == 0
     assert main(args) == 2 and "already holds a run" in capsys.readouterr().err
 
 
@@ -300,6 +308,35 @@ def test_frames_whose_tracking_takes_longer_than_a_frame_interval_are_late(tmp_p
     assert s["frames"] == 24 and s["frames_late"] == 24
     assert s["tracking_latency_p95_s"] == pytest.approx(0.1)
     assert s["late_frames"][0]["late_by_s"] == pytest.approx(0.1 - 1 / 30, abs=1e-4)
+
+
+
+def test_mapping_runs_nicer_than_tracking_while_frames_arrive():
+    """lower_thread_priority (Linux): the calling thread and the threads it starts afterwards (the
+    kernels' pools) become nicer; restore() gives it back where the system allows (root)."""
+    import os
+    import threading
+
+    from voxfuse.online.stream import lower_thread_priority
+
+    seen = {}
+
+    def mapping_thread():
+        me = threading.get_native_id()
+        seen["before"] = os.getpriority(os.PRIO_PROCESS, me)
+        restore = lower_thread_priority(5)
+        seen["mapping"] = os.getpriority(os.PRIO_PROCESS, me)
+        pool = threading.Thread(target=lambda: seen.update(pool=os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+        pool.start()
+        pool.join()
+        restore()
+        seen["after"] = os.getpriority(os.PRIO_PROCESS, me)
+
+    worker = threading.Thread(target=mapping_thread)
+    worker.start()
+    worker.join()
+    assert seen["mapping"] == seen["pool"] == min(19, seen["before"] + 5)
+    assert seen["after"] == (seen["before"] if os.geteuid() == 0 else seen["mapping"])
 
 
 class InterruptingPoses(GivenPoses):

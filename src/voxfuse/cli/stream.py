@@ -79,6 +79,9 @@ def add_parser(sub, name: str) -> None:
 def _tracker(args, source):
     if args.poses == "gt":
         return GivenPoses()
+    if not source.index.has_depth:
+        raise VoxfuseError(f"{args.capture}: --poses track needs depth maps (an RGB-D capture); this capture has "
+                           "colour only: use --poses gt")
     from ..online.tracking import OdometryTracking  # Open3D and gtsam load only for tracking
 
     return OdometryTracking(source)

@@ -80,8 +80,9 @@ class StreamConfig:
     checkpoint_every_s: float = 10.0
     viewer_every_s: float = 1.0
     torch_threads: int | None = None  # mapping's torch/numba threads (None: leave as they are)
-    # Mapping's threads run this much nicer than tracking (Linux thread priorities), so that on a
-    # busy CPU tracking keeps up and mapping takes what is left; 0 = same priority.
+    # While frames arrive, mapping's threads run this much nicer than tracking (Linux thread
+    # priorities), so that on a busy CPU tracking keeps up and mapping takes what is left; the
+    # final refinement gets the priority back where the system allows it; 0 = same priority.
     mapping_nice: int = 0
 
 
@@ -244,21 +245,32 @@ class StreamLog:
 
 
 def lower_thread_priority(nice: int):
-    """Make the calling thread (and the threads it starts from now on) ``nice`` steps nicer;
-    returns a function that restores its priority (where the system allows raising it again)."""
+    """Make the calling thread (and the threads it starts from now on: the kernels' thread pools)
+    ``nice`` steps nicer; returns a function that restores the priority of those threads, where
+    the system allows raising it again (root; elsewhere they stay nicer)."""
     if nice <= 0 or not hasattr(os, "setpriority"):
         return lambda: None
     tid = threading.get_native_id()
     before = os.getpriority(os.PRIO_PROCESS, tid)
+    existing = set(_thread_ids())
     os.setpriority(os.PRIO_PROCESS, tid, min(19, before + nice))
 
     def restore() -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, before)
-        except PermissionError:  # unprivileged: a thread cannot raise its priority back
-            pass
+        for t in [tid] + [t for t in _thread_ids() if t not in existing]:
+            try:
+                os.setpriority(os.PRIO_PROCESS, t, before)
+            except (PermissionError, ProcessLookupError):  # unprivileged, or the thread has ended
+                pass
 
     return restore
+
+
+def _thread_ids() -> list[int]:
+    """Native ids of this process's threads (Linux)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
 
 
 def _set_threads(n: int | None) -> None:
@@ -320,6 +332,7 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
         shared.go.set()
         loop.run_stream()
         stream_seconds = time.perf_counter() - stream_t0
+        restore_priority()  # tracking is done: the final refinement may use the whole CPU
         if not shared.errors:
             loop.finish()
     except KeyboardInterrupt:
