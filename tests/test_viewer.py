@@ -8,7 +8,6 @@ browser test needs no training time and renders the same image every run.
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import os
 import signal
@@ -17,7 +16,6 @@ import subprocess
 import sys
 import time
 import urllib.request
-from contextlib import redirect_stderr
 from pathlib import Path
 
 import numpy as np

@@ -135,6 +135,7 @@ class Viewer:
         self._frusta: dict[int, tuple] = {}  # frame index -> (frustum handle, world_from_cam)
         self._trajectory = None
         self._frustum_scale: float | None = None
+        self._cameras_lock = threading.Lock()  # set_cameras may come from a stream's thread, the toggle from viser's
         self._build_gui()
         self._place_initial_camera(None, None, None)
         self._server.on_client_connect(self._on_connect)
@@ -186,6 +187,10 @@ class Viewer:
             return
         if len(intrinsics) == 1:
             intrinsics = np.repeat(intrinsics, len(poses), 0)
+        with self._cameras_lock:
+            self._draw_cameras(intrinsics, poses, height, width)
+
+    def _draw_cameras(self, intrinsics, poses, height: int, width: int) -> None:
         centres = poses[:, :3, 3]
         first = self._frustum_scale is None
         if first:
@@ -250,9 +255,10 @@ class Viewer:
 
     def set_cameras_visible(self, visible: bool) -> None:
         """Show or hide the capture's frusta and trajectory."""
-        handles = [h for h, _ in self._frusta.values()] + ([self._trajectory] if self._trajectory is not None else [])
-        for handle in handles:
-            handle.visible = bool(visible)
+        with self._cameras_lock:
+            handles = [h for h, _ in self._frusta.values()] + ([self._trajectory] if self._trajectory is not None else [])
+            for handle in handles:
+                handle.visible = bool(visible)
         if self._cameras_input.value != visible:
             self._cameras_input.value = visible
 
