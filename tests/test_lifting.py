@@ -74,14 +74,16 @@ def test_sampling_a_single_hot_pixel():
 
 
 def test_depth_evidence_hand_cases():
-    # measured 2.0, voxel at z 1.9, trunc 0.2 -> (0.5, valid, not occluded); at 2.5 -> (-1, valid, occluded);
-    # a pixel without depth -> (0, 0, 0).
+    # measured 2.0 m, trunc 0.2 m; (tsdf, valid, occluded, near, free, depth_given): a voxel at z 1.9 ->
+    # (0.5, 1, 0, 1, 0, 1), at 2.5 -> (-1, 1, 1, 0, 0, 1), at 1.0 -> (1, 1, 0, 0, 1, 1); no depth -> (0, ..., 0, 1).
     depth = torch.full((1, 4, 4), 2.0)
     depth[0, 0, 0] = 0.0
-    uv = torch.tensor([[[2.5, 2.5], [2.5, 2.5], [0.5, 0.5]]])
-    z = torch.tensor([[1.9, 2.5, 1.0]])
+    uv = torch.tensor([[[2.5, 2.5], [2.5, 2.5], [2.5, 2.5], [0.5, 0.5]]])
+    z = torch.tensor([[1.9, 2.5, 1.0, 1.0]])
     ev = depth_evidence(depth, uv, z, (4, 4), 0.2)
-    torch.testing.assert_close(ev[0], torch.tensor([[0.5, 1.0, 0.0], [-1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]))
+    expected = torch.tensor([[0.5, 1, 0, 1, 0, 1], [-1, 1, 1, 0, 0, 1], [1, 1, 0, 0, 1, 1], [0, 0, 0, 0, 0, 1]],
+                            dtype=torch.float32)
+    torch.testing.assert_close(ev[0], expected)
 
 
 def test_aggregate_hand_case_and_unseen_points():
@@ -118,13 +120,14 @@ def test_lifted_volume_is_invariant_to_view_order():
     maps = [torch.randn(4, 5, 8, 8, generator=g), torch.randn(4, 3, 4, 4, generator=g)]
     lo, voxel, shape = np.array([-0.4, -0.4, -0.4]), 0.1, (9, 9, 9)
     vol = lift_views(maps, views, lo, voxel, shape, 0.3)
-    assert vol.shape == (2 * (5 + 3 + 3 + 3) + 1, 9, 9, 9)
+    assert vol.shape == (2 * (5 + 3 + 3 + 6) + 1, 9, 9, 9)
     perm = [2, 0, 3, 1]
     vol_p = lift_views([m[perm] for m in maps], views.select(perm), lo, voxel, shape, 0.3)
     torch.testing.assert_close(vol_p, vol, atol=1e-5, rtol=1e-5)
-    # without depth the three depth channels (and their variances) are zero
+    # without depth the six depth channels (means 11..16, variances 28..33) are zero
     no_depth = lift_views(maps, Views(views.images, views.intrinsics, views.world_from_cam), lo, voxel, shape, 0.3)
-    assert torch.count_nonzero(no_depth[11:14]) == 0 and torch.count_nonzero(vol[11:14]) > 0
+    depth_ch = [*range(11, 17), *range(28, 34)]
+    assert torch.count_nonzero(no_depth[depth_ch]) == 0 and torch.count_nonzero(vol[11:17]) > 0
 
 
 # --- encoder ------------------------------------------------------------------------------------

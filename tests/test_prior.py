@@ -239,16 +239,30 @@ def test_gradients_flow_from_the_rendering_loss_into_the_encoder(tiny_dataset):
     assert not any(p.requires_grad for p in frozen.encoder.parameters())
 
 
+def _mean_loss(net: PriorNet, ds: PriorDataset) -> float:
+    """The training loss on fixed examples of every training object (RGB-D, 2 views, 512 rays)."""
+    total = []
+    with torch.no_grad():
+        for k, obj in enumerate(ds.objects):
+            for seed in range(3):
+                ex = training_example(obj, np.random.default_rng([k, seed]), 2, 2, 512, 0.0, TINY.image_size)
+                lo, voxel = prior_box(ex.views.world_from_cam.double().numpy(), net.cfg)
+                out = render_grid_field(net.grid_field(ex.views, lo, voxel, True), ex.targets.rays, torch.ones(3))
+                total.append(float(prior_loss(out, ex.targets, 0.5, 0.1).total))
+    return float(np.mean(total))
+
+
 def test_a_tiny_prior_trains_and_its_loss_falls(tiny_dataset, tmp_path):
     summary = train_prior(TINY, PriorTrainConfig(dataset=str(tiny_dataset), max_steps=30, batch=1, views=2, rays=256,
-                                                 lr=3e-3, checkpoint_every_s=1e9), tmp_path / "p", show_progress=False)
+                                                 lr=3e-3, lr_final_ratio=1.0, checkpoint_every_s=1e9), tmp_path / "p",
+                          show_progress=False)
     assert summary["steps"] == 30
-    history = json.loads((tmp_path / "p" / "history.json").read_text())
-    first = np.mean([h["loss"] for h in history[:8]])
-    last = np.mean([h["loss"] for h in history[-8:]])
-    assert last < 0.7 * first, (first, last)
     for name in ("prior.pt", "checkpoint.pt", "loss.png", "train_summary.json", "config.json"):
         assert (tmp_path / "p" / name).is_file()
+    ds = PriorDataset(tiny_dataset, "train", min_views=3)
+    before = _mean_loss(PriorNet(TINY), ds)
+    after = _mean_loss(load_prior(tmp_path / "p").net, ds)
+    assert after < 0.8 * before, (before, after)
 
 
 def _state(path: Path) -> dict:
@@ -256,7 +270,9 @@ def _state(path: Path) -> dict:
 
 
 def test_resume_continues_where_training_stopped(tiny_dataset, tmp_path):
-    cfg = PriorTrainConfig(dataset=str(tiny_dataset), max_steps=4, batch=1, views=2, rays=128, checkpoint_every_s=1e9)
+    # constant learning rate: the decay schedule depends on the budget, which the interrupted part does not share
+    cfg = PriorTrainConfig(dataset=str(tiny_dataset), max_steps=4, batch=1, views=2, rays=128, checkpoint_every_s=1e9,
+                           lr_final_ratio=1.0)
     train_prior(TINY, cfg, tmp_path / "straight", show_progress=False)
     train_prior(TINY, dataclasses.replace(cfg, max_steps=2), tmp_path / "resumed", show_progress=False)
     with pytest.raises(VoxfuseError, match="--resume"):
@@ -282,7 +298,8 @@ def test_ddp_on_two_processes_matches_one_process(tiny_dataset, tmp_path):
     moved = {k: float((a[k] - c).abs().max()) for k, c in PriorNet(PriorConfig(grid=8, frozen=True)).state_dict().items()
              if c.is_floating_point()}
     assert max(moved.values()) > 1e-3  # training changed the parameters ...
-    assert max(diffs.values()) < 1e-4, max(diffs.items(), key=lambda kv: kv[1])  # ... identically
+    # ... identically, up to the order of floating-point sums (measured: 3e-7 after 3 steps)
+    assert max(diffs.values()) < 1e-5, max(diffs.items(), key=lambda kv: kv[1])
 
 
 # --- checkpoint format and bad input -------------------------------------------------------------------

@@ -42,6 +42,9 @@ def add_parser(sub, name: str) -> None:
     t.add_argument("--lr", type=float, default=DEFAULTS_T.lr, help="learning rate (default %(default)s; encoder: --lr-encoder)")
     t.add_argument("--lr-encoder", type=float, default=DEFAULTS_T.lr_encoder, help="encoder learning rate when fine-tuned (default %(default)s)")
     t.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    t.add_argument("--threads", type=int, metavar="N",
+                   help="CPU threads per process (default: torch's, all cores; torchrun sets 1). On a shared machine "
+                   "1 thread per process was 3-4x faster than 2 (threads wait for each other when the CPU is busy)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoint-every", type=float, default=DEFAULTS_T.checkpoint_every_s, metavar="S", help="seconds between checkpoints")
     t.add_argument("--resume", action="store_true", help="continue the training in --out from its checkpoint")
@@ -70,7 +73,12 @@ def add_parser(sub, name: str) -> None:
 
 
 def run_train(args) -> int:
+    import torch
+
     from ..prior.train import train_prior
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     pcfg = PriorConfig(pretrained=not args.no_pretrained, frozen=args.frozen, grid=args.grid or DEFAULTS_P.grid)
     tcfg = PriorTrainConfig(

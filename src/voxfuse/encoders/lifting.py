@@ -12,8 +12,10 @@ fy Y_c/Z_c + cy)`` (:func:`voxfuse.camera.project`, pixel centres at +0.5), and 
   viewing ray in z, ``s = z_measured(u, v) - Z_c`` (positive in front of the surface, i.e. in
   seen free space), truncated to ``clamp(s / trunc, -1, 1)``; the measured depth is read with the
   nearest pixel (interpolating depth across an edge invents surfaces). Flags: ``depth_valid``
-  (the pixel has a measurement) and ``occluded`` (``s < -trunc``: the voxel is hidden behind the
-  surface, so this view says nothing about it).
+  (the pixel has a measurement), ``occluded`` (``s < -trunc``: the voxel is hidden behind the
+  surface, so this view says nothing about it), ``near`` (``|s| <= trunc``: at the measured
+  surface), ``free`` (``s > trunc``: seen empty, in front of the surface) and ``depth_given`` (1: the
+  view came with a depth map, so an invalid pixel means no return: background, or a sensor dropout).
 
 A view contributes to a vertex only when the vertex is in its frustum (``Z_c > 0`` and ``(u, v)``
 inside the image). Views are aggregated order-invariantly with the in-frustum weights ``m_v``:
@@ -32,6 +34,7 @@ import torch.nn.functional as F
 from ..camera import invert_pose, project, transform_points
 
 EPS = 1e-6
+DEPTH_CHANNELS = 6  # tsdf, depth_valid, occluded, near, free, depth_given
 
 
 @dataclass
@@ -113,17 +116,20 @@ def sample_maps(maps: torch.Tensor, uv: torch.Tensor, size: tuple[int, int], mod
 
 
 def depth_evidence(depths: torch.Tensor, uv: torch.Tensor, z: torch.Tensor, size, truncation: float) -> torch.Tensor:
-    """``[V, P, 3]``: truncated signed distance ``clamp((z_measured - z) / trunc, -1, 1)`` (0 where the
-    pixel has no measurement), ``depth_valid`` and ``occluded`` (``z_measured - z < -trunc``) flags.
+    """``[V, P, 6]``: truncated signed distance ``clamp(s / trunc, -1, 1)`` with ``s = z_measured - z``
+    (0 where the pixel has no measurement), and the flags ``depth_valid``, ``occluded`` (``s < -trunc``),
+    ``near`` (``|s| <= trunc``), ``free`` (``s > trunc``) and ``depth_given`` (always 1 here).
 
-    Example: measured 2.0 m, voxel at z = 1.9 m, trunc 0.2 m -> (0.5, 1, 0); at z = 2.5 m -> (-1, 1, 1).
+    Example: measured 2.0 m, trunc 0.2 m: a voxel at z = 1.9 m gives (0.5, 1, 0, 1, 0, 1), at 2.5 m
+    (-1, 1, 1, 0, 0, 1), at 1.0 m (1, 1, 0, 0, 1, 1); on a pixel without depth (0, 0, 0, 0, 0, 1).
     """
     measured = sample_maps(depths[:, None], uv, size, mode="nearest")[..., 0]
     valid = measured > 0
     sdf = measured - z
     tsdf = torch.where(valid, (sdf / truncation).clamp(-1.0, 1.0), torch.zeros_like(sdf))
-    occluded = valid & (sdf < -truncation)
-    return torch.stack([tsdf, valid.to(tsdf.dtype), occluded.to(tsdf.dtype)], -1)
+    flags = [valid, valid & (sdf < -truncation), valid & (sdf.abs() <= truncation), valid & (sdf > truncation),
+             torch.ones_like(valid)]
+    return torch.stack([tsdf] + [f.to(tsdf.dtype) for f in flags], -1)
 
 
 def aggregate_views(per_view: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -149,9 +155,10 @@ def lift_views(
     truncation: float,
     use_depth: bool = True,
 ) -> torch.Tensor:
-    """The lifted volume ``[2 C + 1, X, Y, Z]`` (see the module doc), ``C = sum_s C_s + 3 + 3``:
-    per-view features of every map, the colour and the three depth-evidence channels (zeros when
-    the views have no depth or ``use_depth`` is False)."""
+    """The lifted volume ``[2 C + 1, X, Y, Z]`` (see the module doc), ``C = sum_s C_s + 3 + 6``:
+    per-view features of every map, the colour and the six depth-evidence channels (zeros when
+    the views have no depth or ``use_depth`` is False). Channel ``c < C`` is the mean of per-view
+    channel ``c``, ``C + c`` its variance, ``2 C`` the fraction of views that see the vertex."""
     size = views.size
     points = vertex_positions(lo, voxel_size, shape, views.images.device).reshape(-1, 3)
     uv, z, inside = project_points(points, views)
@@ -160,7 +167,7 @@ def lift_views(
     if use_depth and views.depths is not None:
         parts.append(depth_evidence(views.depths, uv, z, size, truncation))
     else:
-        parts.append(torch.zeros(*z.shape, 3, dtype=z.dtype, device=z.device))
+        parts.append(torch.zeros(*z.shape, DEPTH_CHANNELS, dtype=z.dtype, device=z.device))
     per_view = torch.cat(parts, -1)
     fused = aggregate_views(per_view, inside)
     return fused.t().reshape(-1, *shape)

@@ -62,6 +62,7 @@ class PriorTrainConfig:
     rgb_only_prob: float = 0.3
     lr: float = 1e-3
     lr_encoder: float = 1e-4
+    lr_final_ratio: float = 0.1  # exponential decay to this fraction at the end of the budget (steps or minutes)
     mask_weight: float = 0.5  # (opacity - mask)^2, masks are training targets only
     depth_weight: float = 0.1  # L1 on z-depth (metres) where the target has depth
     grad_clip: float = 1.0

@@ -4,7 +4,7 @@ feature grids of a :class:`~voxfuse.fields.voxel_field.VoxelField`, plus the fie
 (shared by all objects and trained with the network).
 
 Shapes for the default config (grid 32, 3 scales of 16 channels): the lifted volume has
-``2 (3 * 16 + 3 + 3) + 1 = 109`` channels on 32^3 vertices; the U-Net projects them pointwise to 24
+``2 (3 * 16 + 3 + 6) + 1 = 115`` channels on 32^3 vertices; the U-Net projects them pointwise to 24
 channels at 32^3, convolves at 16^3 (48) and 8^3 (64) and ends with pointwise layers at 32^3 that
 see the upsampled context and the projected input (fine detail, such as the measured surface,
 needs no downsampling); it outputs ``1 + n_features`` channels per vertex.
@@ -20,10 +20,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..encoders.efficientnet import EfficientNetFeatures
-from ..encoders.lifting import Views, lift_views
+from ..encoders.lifting import DEPTH_CHANNELS, Views, lift_views
 from ..fields.voxel_field import make_decoder
 from .config import PriorConfig
 from .render import GridField, density_shift
+
+#: Initial weight of the depth skip (raw density per unit of mean tsdf and of free-view fraction): a vertex
+#: behind the surface in every view (tsdf -1) goes from step opacity 0.02 to about 0.9; seen free space empties.
+CARVE_INIT = 8.0
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -67,22 +71,41 @@ def initial_density_bias(cfg: PriorConfig) -> float:
 
 
 class PriorNet(nn.Module):
-    """Views -> (raw density ``[X, Y, Z, 1]``, features ``[X, Y, Z, n_features]``) on a given cube."""
+    """Views -> (raw density ``[X, Y, Z, 1]``, features ``[X, Y, Z, n_features]``) on a given cube.
+
+    Output = U-Net(lifted) + a learned pointwise (linear) skip from the lifted volume + a fixed colour
+    term. Two initialisations give the untrained network a useful start (both are then learned):
+
+    * density: the skip starts as ``D += -k mean_v (tsdf_v + free_v + depth_given_v - valid_v)`` with
+      ``k`` = :data:`CARVE_INIT`: a ramp through the measured surface (``tsdf`` from +1 in front to -1
+      behind), emptied seen free space and emptied rays with no return (a depth pixel without a
+      measurement sees through the vertex); 0 for views without depth; on top of the bias for ``init_alpha``;
+    * colour: ``F[:3] += logit(clamp(mean_v rgb_v, 0.02, 0.98))``, the mean colour the views see at the
+      vertex, so that ``c = sigmoid(F[:3] + ...)`` starts at the observed colour.
+    """
 
     def __init__(self, cfg: PriorConfig, seed: int = 0):
         super().__init__()
         self.cfg = cfg
+        n_maps = len(cfg.strides) * cfg.feature_channels
+        self.rgb_channel = n_maps  # mean colour: lifted channels n_maps .. n_maps + 2
+        tsdf, valid, free, given = (n_maps + 3 + k for k in (0, 1, 4, 5))  # tsdf, valid, occluded, near, free, given
+        c_view = n_maps + 3 + DEPTH_CHANNELS
+        c_out = 1 + cfg.field.n_features
         with torch.random.fork_rng(devices=[]):  # seeded initialisation, global RNG left as it was
             torch.manual_seed(seed)
             self.encoder = EfficientNetFeatures(cfg.pretrained, cfg.frozen, cfg.strides)
             self.reduce = nn.ModuleList(nn.Conv2d(c, cfg.feature_channels, 1) for c in self.encoder.channels)
-            c_view = len(cfg.strides) * cfg.feature_channels + 3 + 3
-            self.volume = VolumeNet(2 * c_view + 1, cfg.width, 1 + cfg.field.n_features)
+            self.volume = VolumeNet(2 * c_view + 1, cfg.width, c_out)
             last = self.volume.head[-1]
             nn.init.normal_(last.weight, std=1e-3)
-        nn.init.zeros_(last.bias)
+        self.skip = nn.Conv3d(2 * c_view + 1, c_out, 1, bias=False)
         with torch.no_grad():
+            nn.init.zeros_(last.bias)
             last.bias[0] = initial_density_bias(cfg)
+            self.skip.weight.zero_()
+            for channel, sign in ((tsdf, -1.0), (free, -1.0), (given, -1.0), (valid, 1.0)):
+                self.skip.weight[0, channel] = sign * CARVE_INIT
         self.decoder = make_decoder(cfg.field, torch.Generator().manual_seed(seed))
 
     def forward(self, views: Views, lo, voxel_size: float, use_depth: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,8 +113,11 @@ class PriorNet(nn.Module):
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.frozen):
             encoded = self.encoder(views.images)
         maps = [r(m) for r, m in zip(self.reduce, encoded)]
-        vol = lift_views(maps, views, lo, voxel_size, (n, n, n), self.cfg.truncation_voxels * voxel_size, use_depth)
-        grid = self.volume(vol[None])[0].permute(1, 2, 3, 0)
+        vol = lift_views(maps, views, lo, voxel_size, (n, n, n), self.cfg.truncation_voxels * voxel_size, use_depth)[None]
+        out = self.volume(vol) + self.skip(vol)
+        rgb = vol[:, self.rgb_channel : self.rgb_channel + 3].clamp(0.02, 0.98)
+        out = torch.cat([out[:, :1], out[:, 1:4] + torch.logit(rgb), out[:, 4:]], 1)
+        grid = out[0].permute(1, 2, 3, 0)
         return grid[..., :1], grid[..., 1:]
 
     def grid_field(self, views: Views, lo, voxel_size: float, use_depth: bool = True) -> GridField:

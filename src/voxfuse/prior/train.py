@@ -6,9 +6,10 @@ and every example's random choices (its views, RGB-D or RGB only, its target ray
 generator seeded by ``(seed, step, slot)``. Process ``r`` of ``W`` takes the slots ``b`` with
 ``b mod W = r``; its loss is the mean over its slots and DDP averages the gradients over processes,
 so ``W`` processes compute the gradient of the same global mean as one process with the same global
-batch, and reach the same parameters up to floating-point summation order. All processes stop
-together: the stop decision (step or time budget, read on process 0's clock) travels with the
-per-step loss all-reduce. Process 0 writes the atomic checkpoints (every ``checkpoint_every_s``,
+batch, and reach the same parameters up to floating-point summation order. The budget used,
+``progress = max(step / max_steps, minutes / max_minutes)`` on process 0's clock, travels with the
+per-step loss all-reduce, so all processes decay the learning rate alike
+(``lr = lr_0 * lr_final_ratio^progress``) and stop together at ``progress = 1``. Process 0 writes the atomic checkpoints (every ``checkpoint_every_s``,
 on a background thread, and on Ctrl-C), the history, the loss plot and ``prior.pt``.
 """
 
@@ -218,7 +219,10 @@ def train_prior(pcfg: PriorConfig, tcfg: PriorTrainConfig, out_dir: Path, resume
     run_start, run_step = time.perf_counter(), step
     last_save = last_log = time.perf_counter()
     ema = history[-1]["mse_ema"] if history else None
+    progress = history[-1]["progress"] if history else 0.0
     params = [p for p in net.parameters() if p.requires_grad]
+    for group in opt.param_groups:
+        group.setdefault("initial_lr", group["lr"])
     try:
         while step < tcfg.max_steps:
             examples = local_examples(ds, pcfg, tcfg, step, d)
@@ -227,20 +231,26 @@ def train_prior(pcfg: PriorConfig, tcfg: PriorTrainConfig, out_dir: Path, resume
             loss.backward()
             if tcfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
+            for group in opt.param_groups:  # exponential decay to lr_final_ratio over the budget
+                group["lr"] = group["initial_lr"] * tcfg.lr_final_ratio ** min(progress, 1.0)
             opt.step()
             step += 1
             seconds = time.perf_counter() - start
-            out_of_time = tcfg.max_minutes is not None and seconds >= 60.0 * tcfg.max_minutes
-            stats = torch.tensor([float(loss.detach()), float(mse), float(out_of_time and d.main)], dtype=torch.float64)
+            # The budget used, on process 0's clock (the others send 0), travels with the loss all-reduce.
+            progress = step / tcfg.max_steps
+            if tcfg.max_minutes:
+                progress = max(progress, seconds / (60.0 * tcfg.max_minutes))
+            stats = torch.tensor([float(loss.detach()), float(mse), progress if d.main else 0.0], dtype=torch.float64)
             if d.world > 1:
                 stats = stats.to(d.device)
                 dist.all_reduce(stats)
                 stats = stats.cpu()
                 stats[:2] /= d.world
-            g_loss, g_mse, stop = float(stats[0]), float(stats[1]), bool(stats[2] > 0)
+            g_loss, g_mse, progress = float(stats[0]), float(stats[1]), float(stats[2])
+            stop = progress >= 1.0
             ema = g_mse if ema is None else 0.95 * ema + 0.05 * g_mse
             history.append({"step": step, "seconds": round(seconds, 2), "loss": g_loss, "mse": g_mse, "mse_ema": ema,
-                            "psnr_ema": psnr_from_mse(ema)})
+                            "psnr_ema": psnr_from_mse(ema), "progress": round(progress, 6)})
             if d.main:
                 rate = (step - run_step) * tcfg.batch / max(time.perf_counter() - run_start, 1e-9)
                 status = f"loss {g_loss:.4f} psnr {psnr_from_mse(ema):.2f} dB {rate:.2f} objects/s"
