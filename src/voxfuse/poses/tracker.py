@@ -20,7 +20,9 @@ Per frame ``k`` (time ``t_k``):
    ``AttitudeFactorPose3`` per frame that keeps the measured specific-force direction pointing
    up (roll and pitch). The gyro bias is estimated online by the graph from the visual rotations.
 4. **Status**: ``tracked`` (alignment accepted), ``imu-only`` (alignment rejected, the gyroscope
-   and accelerometer carried the pose), ``lost`` (rejected and no IMU to carry it: the pose is the
+   and accelerometer carried the pose, for at most ``max_imu_only_s`` since the last accepted
+   alignment; after that the inertial chain is cut and the next accepted frame starts a new one),
+   ``lost`` (rejected and no IMU to carry it: the pose is the
    constant-velocity guess, reported, left out of the training split, and the next frames try to
    re-localise against the map). Rejections name their reason (few valid depth pixels, low
    overlap, a degenerate flat scene, a singular system).
@@ -78,6 +80,7 @@ class TrackerConfig:
     integrate_all: bool = False
     relocalise_iterations: tuple[int, ...] = (20, 10, 5)
     lost_extrapolation: int = 3  # lost frames the constant-velocity guess runs on before it holds
+    max_imu_only_s: float = 1.0  # dead reckoning beyond this without an accepted alignment is "lost"
     imu_noise: str = "euroc"  # noise densities assumed for the IMU (voxfuse.sensors.imu_noise presets)
     #: Visual information = Open3D's point-to-plane sum J^T J (per m^2) times this; the pixels'
     #: residuals are not independent (calibration of the depth, the model's own error), so each
@@ -223,7 +226,7 @@ def check_trackable(capture: Capture, use_imu: bool) -> None:
             raise VoxfuseError(f"{capture.source}: has an IMU but its frames have no timestamps; run with --no-imu")
         if capture.imu_from_cam is None:
             raise VoxfuseError(f"{capture.source}: has an IMU but no imu_from_cam (the camera-IMU extrinsic, 4x4); "
-                               "add it to the capture or run with --no-imu")
+                               "give it with --imu-from-cam MATRIX.txt or run with --no-imu")
         capture.imu.check_covers(float(capture.timestamps[0]), float(capture.timestamps[-1]))
 
 
@@ -274,6 +277,8 @@ class InertialGraph:
         self.bias = gtsam.imuBias.ConstantBias()
         self._pending = None
         self._deferred_attitude: list[int] = []
+        self.keys = [0]  # frames in the graph (lost frames of a broken inertial chain are not)
+        self.broken = False
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         x0 = gtsam.Pose3(self.pose_imu[0])
         graph.add(gtsam.PriorFactorPose3(X(0), x0, gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
@@ -293,7 +298,7 @@ class InertialGraph:
     # -- prediction ---------------------------------------------------------------------------
     def predict(self, t: float) -> np.ndarray | None:
         """Predicted world_from_cam at ``t`` for the next frame (None without a gyroscope)."""
-        if not self.has_gyro:
+        if not self.has_gyro or self.broken:
             return None
         pim = imu_lib.preintegrate(self.imu, self.times[-1], t, self.params, self.bias)
         pose, vel = imu_lib.predict(pim, self.pose_imu[-1], self.velocity[-1], self.bias)
@@ -334,13 +339,23 @@ class InertialGraph:
         world_from_cam estimate of frame ``k``."""
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         self.times.append(t)
+        prev = self.keys[-1]
         guess_imu = guess_world_from_cam @ self.cam_from_imu
         values.insert(X(k), gtsam.Pose3(guess_imu))
-        if self.has_gyro:
+        if self.has_gyro and self.broken:  # a new inertial segment after a lost stretch
+            if visual is None:
+                raise VoxfuseError("internal: an inertial segment must start with an accepted alignment")
+            values.insert(V(k), np.zeros(3))
+            values.insert(B(k), self.bias)
+            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, self.cfg.velocity_prior)))
+            graph.add(gtsam.PriorFactorConstantBias(B(k), self.bias, gtsam.noiseModel.Diagonal.Sigmas(
+                np.r_[[self.cfg.bias_prior_accel] * 3, [self.cfg.bias_prior_gyro] * 3])))
+            self.broken = False
+        elif self.has_gyro:
             pim, _, vel = self._pending
             values.insert(V(k), vel)
             values.insert(B(k), self.bias)
-            graph.add(imu_lib.imu_factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+            graph.add(imu_lib.imu_factor(X(prev), V(prev), X(k), V(k), B(prev), B(k), pim))
         if visual is not None:
             ref_key, ref_from_cam, info_left, ref_world_from_cam = visual
             info_cam = _right_information(info_left, ref_from_cam)
@@ -353,10 +368,11 @@ class InertialGraph:
                 graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(absolute), noise))
         elif not self.has_gyro:  # keep the graph connected: a weak constant-velocity link
             rel = np.linalg.inv(self.pose_imu[-1]) @ guess_imu
-            graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(rel), gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
+            graph.add(gtsam.BetweenFactorPose3(X(prev), X(k), gtsam.Pose3(rel), gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
         self._attitude(graph, k)
         self.isam.update(graph, values)
         pose = self.isam.calculateEstimatePose3(X(k)).matrix()
+        self.keys.append(k)
         self.pose_imu.append(pose)
         if self.has_gyro:
             self.velocity.append(np.asarray(self.isam.calculateEstimateVector(V(k))))
@@ -380,9 +396,17 @@ class InertialGraph:
         self._deferred_attitude = []
         self.isam.update(graph, gtsam.Values())
 
-    def final_world_from_cam(self, n: int) -> np.ndarray:
+    def break_chain(self) -> None:
+        """Dead reckoning has run too long: stop the inertial chain here; the next accepted frame
+        starts a new segment (loose velocity prior, the last bias) instead of an IMU factor."""
+        self.broken = True
+
+    def final_world_from_cam(self, poses: list[np.ndarray]) -> np.ndarray:
+        """The smoothed world_from_cam of every frame in the graph; ``poses[k]`` for the others."""
         est = self.isam.calculateEstimate()
-        return np.stack([est.atPose3(X(k)).matrix() @ self.imu_from_cam for k in range(n)])
+        in_graph = set(self.keys)
+        return np.stack([est.atPose3(X(k)).matrix() @ self.imu_from_cam if k in in_graph else poses[k]
+                         for k in range(len(poses))])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -452,6 +476,7 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
 
     t_start = time.perf_counter()
     poses = [pose0]
+    last_tracked = float(times[0])
     image0 = rgbd_image(capture.images[0], capture.depths[0])
     model.integrate(image0, pose0)
     kf = {"index": 0, "pose": pose0, "ref": model.render(pose0) if cfg.reference == "model" else image0,
@@ -486,16 +511,22 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
         if few and result.ok:
             result.ok, result.reason = False, f"few valid depth pixels ({n_valid}, keyframe had {kf['n_valid']})"
         measured = ref_pose @ result.ref_from_cam
-        if graph is not None:
+        if result.ok:
+            status, last_tracked = "tracked", float(times[k])
+        elif graph is not None and graph.has_gyro and not graph.broken and times[k] - last_tracked <= cfg.max_imu_only_s:
+            status = "imu-only"
+        else:
+            status = "lost"
+            if graph is not None and graph.has_gyro and not graph.broken:
+                result.reason += f"; no accepted alignment for over {cfg.max_imu_only_s:g} s, the IMU alone no longer carries the pose"
+                graph.break_chain()
+                prediction = motion_model(poses, times, [r.status != "lost" for r in records], k, cfg.lost_extrapolation)
+        if graph is not None and not (graph.has_gyro and status == "lost"):
             visual = (ref_key, result.ref_from_cam, result.information, ref_pose) if result.ok else None
             with clock("imu_graph"):
                 pose = graph.add_frame(k, float(times[k]), measured if result.ok else prediction, visual)
         else:
             pose = measured if result.ok else prediction
-        if result.ok:
-            status = "tracked"
-        else:
-            status = "imu-only" if graph is not None and graph.has_gyro else "lost"
         poses.append(pose)
         if graph is not None:
             graph.settle_gravity(poses)
@@ -518,7 +549,7 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
         records.append(rec)
         if progress:
             progress(1)
-    world_from_cam = graph.final_world_from_cam(n) if graph is not None else np.stack(poses)
+    world_from_cam = graph.final_world_from_cam(poses) if graph is not None else np.stack(poses)
     seconds = time.perf_counter() - t_start
     imu_used = "none"
     bias_g = bias_a = None
