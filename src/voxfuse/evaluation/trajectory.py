@@ -35,7 +35,8 @@ from scipy.spatial.transform import Rotation
 
 from ..conventions import opencv_from_opengl_pose
 from ..errors import VoxfuseError
-from ..io.common import matrix4, read_json, read_numeric_rows
+from ..io.common import (json_list, json_number, json_object, matrix4, read_json, read_numeric_rows, read_text_lines,
+                         rotations_from_quaternions)
 from ..io.euroc import read_euroc_cam_groundtruth
 from ..io.sevenscenes import _read_matrix
 from ..io.tum import read_tum_trajectory
@@ -196,12 +197,13 @@ def read_transforms_json(path: Path, fps: float | None = None) -> tuple[np.ndarr
     ``voxfuse track``'s, ``voxfuse simulate-imu``'s, a run's ``refined_transforms.json``), without
     reading any image. Frames without ``timestamp`` get ``k / fps``."""
     meta = read_json(path)
-    frames = meta.get("frames")
+    frames = [json_object(fr, f"{path} frame {k}") for k, fr in enumerate(json_list(meta.get("frames", []), str(path), "frames"))]
     if not frames:
         raise VoxfuseError(f"{path}: no frames listed")
-    axes = meta.get("camera_axes", "opengl").lower()
-    if axes not in ("opengl", "opencv"):
-        raise VoxfuseError(f"{path}: camera_axes must be 'opengl' or 'opencv', got '{axes}'")
+    axes = meta.get("camera_axes", "opengl")
+    if not isinstance(axes, str) or axes.lower() not in ("opengl", "opencv"):
+        raise VoxfuseError(f"{path}: camera_axes must be 'opengl' or 'opencv', got {axes!r}")
+    axes = axes.lower()
     poses = []
     for k, fr in enumerate(frames):
         if "transform_matrix" not in fr:
@@ -210,7 +212,7 @@ def read_transforms_json(path: Path, fps: float | None = None) -> tuple[np.ndarr
         poses.append(opencv_from_opengl_pose(pose) if axes == "opengl" else pose)
     stamped = ["timestamp" in fr for fr in frames]
     if all(stamped):
-        times = np.array([float(fr["timestamp"]) for fr in frames])
+        times = np.array([json_number(fr["timestamp"], f"{path} frame {k}", "timestamp") for k, fr in enumerate(frames)])
     elif not any(stamped):
         times = _indexed_times(len(frames), fps, str(path))
     else:
@@ -223,7 +225,7 @@ def read_euroc_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
     (``p``, ``q_w q_x q_y q_z`` of R_cw, see :func:`voxfuse.io.euroc.read_euroc_cam_groundtruth`) ->
     world_from_cam. 17 columns: EuRoC's ``state_groundtruth_estimate0/data.csv`` (``p``, ``q`` of R_wb,
     velocity, biases) -> world_from_body (the IMU)."""
-    first = next(line for line in Path(path).read_text().splitlines() if line.strip() and not line.startswith("#"))
+    first = next((line for line in read_text_lines(path) if line.strip() and not line.startswith("#")), "")
     if len(first.replace(",", " ").split()) != 17:
         return read_euroc_cam_groundtruth(path)
     rows, lines = read_numeric_rows(path, 17, "timestamp [ns], p_x, p_y, p_z, q_w, q_x, q_y, q_z, v (3), b_w (3), b_a (3)")
@@ -231,13 +233,13 @@ def read_euroc_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if bad.any():
         raise VoxfuseError(f"{path} line {lines[int(np.argmax(bad))]}: NaN or infinite values")
     pose = np.tile(np.eye(4), (len(rows), 1, 1))
-    pose[:, :3, :3] = Rotation.from_quat(rows[:, [5, 6, 7, 4]]).as_matrix()
+    pose[:, :3, :3] = rotations_from_quaternions(rows[:, [5, 6, 7, 4]], path, lines)
     pose[:, :3, 3] = rows[:, 1:4]
     return rows[:, 0] * 1e-9, pose
 
 
 def _is_comma_separated(path: Path) -> bool:
-    for line in path.read_text().splitlines():
+    for line in read_text_lines(path):
         if line.strip() and not line.lstrip().startswith("#"):
             return "," in line
     raise VoxfuseError(f"{path}: no data rows")

@@ -14,7 +14,7 @@ import numpy as np
 from ..conventions import opencv_from_opengl_pose
 from ..errors import VoxfuseError
 from ..types import Capture
-from .common import matrix4, read_json, scale_intrinsics
+from .common import json_list, json_number, json_object, json_text, matrix4, read_json, scale_intrinsics
 from .images import downscale_image, read_rgb
 
 SPLITS = ("train", "val", "test")
@@ -26,7 +26,7 @@ def is_blender(folder: Path) -> bool:
 
 def _image_path(folder: Path, file_path: str) -> Path:
     p = folder / file_path
-    return p if p.suffix.lower() in (".png", ".jpg", ".jpeg") else p.with_name(p.name + ".png")
+    return p if p.suffix.lower() in (".png", ".jpg", ".jpeg") else p.parent / (p.name + ".png")
 
 
 def load_blender(folder: Path, downscale: int = 1, background=(1.0, 1.0, 1.0)) -> Capture:
@@ -38,20 +38,22 @@ def load_blender(folder: Path, downscale: int = 1, background=(1.0, 1.0, 1.0)) -
         if not meta_path.is_file():
             continue
         meta = read_json(meta_path)
-        frames = meta.get("frames")
+        frames = json_list(meta.get("frames", []), str(meta_path), "frames")
         if not frames:
             raise VoxfuseError(f"{meta_path}: no frames listed")
         if "camera_angle_x" not in meta:
             raise VoxfuseError(f"{meta_path}: missing 'camera_angle_x'")
+        angle_x = json_number(meta["camera_angle_x"], str(meta_path), "camera_angle_x", positive=True)
         start = len(images)
         for k, fr in enumerate(frames):
             where = f"{meta_path} frame {k}"
+            fr = json_object(fr, where)
             if "file_path" not in fr or "transform_matrix" not in fr:
                 raise VoxfuseError(f"{where}: needs 'file_path' and 'transform_matrix'")
-            path = _image_path(folder, fr["file_path"])
+            path = _image_path(folder, json_text(fr["file_path"], where, "file_path"))
             img = read_rgb(path, background=bg)
             h, w = img.shape[:2]
-            focal = 0.5 * w / np.tan(0.5 * float(meta["camera_angle_x"]))
+            focal = 0.5 * w / np.tan(0.5 * angle_x)
             images.append(downscale_image(img, downscale))
             intr.append(scale_intrinsics([focal, focal, 0.5 * w, 0.5 * h], downscale))
             poses.append(opencv_from_opengl_pose(matrix4(fr["transform_matrix"], where)))

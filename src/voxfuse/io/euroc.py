@@ -7,11 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import VoxfuseError
 from ..types import ImuSamples
-from .common import read_numeric_rows
+from .common import read_numeric_rows, rotations_from_quaternions
 
 EUROC_IMU_HEADER = (
     "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
@@ -41,7 +40,7 @@ def read_euroc_cam_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if np.any(np.diff(rows[:, 0]) <= 0):
         k = int(np.argmax(np.diff(rows[:, 0]) <= 0)) + 1
         raise VoxfuseError(f"{path} line {lines[k]}: timestamps are not strictly increasing")
-    r_cw = Rotation.from_quat(rows[:, [5, 6, 7, 4]]).as_matrix()  # scipy wants x, y, z, w
+    r_cw = rotations_from_quaternions(rows[:, [5, 6, 7, 4]], path, lines)  # scipy wants x, y, z, w
     pose = np.tile(np.eye(4), (len(rows), 1, 1))
     pose[:, :3, :3] = np.transpose(r_cw, (0, 2, 1))
     pose[:, :3, 3] = rows[:, 1:4]

@@ -16,7 +16,7 @@ def _open(path: Path) -> Image.Image:
     try:
         img = Image.open(path)
         img.load()
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
         raise VoxfuseError(f"{path}: cannot read image ({exc})") from None
     return img
 
@@ -70,6 +70,8 @@ def downscale_image(img: np.ndarray, factor: int) -> np.ndarray:
     """
     if factor == 1:
         return img
+    if factor > min(img.shape[:2]):
+        raise VoxfuseError(f"--downscale {factor} is larger than the {img.shape[1]}x{img.shape[0]} images")
     h, w = (img.shape[0] // factor) * factor, (img.shape[1] // factor) * factor
     c = img[:h, :w]
     return c.reshape(h // factor, factor, w // factor, factor, -1).mean(axis=(1, 3)).astype(img.dtype)

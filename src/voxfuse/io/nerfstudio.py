@@ -63,7 +63,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
     if not frames:
         raise VoxfuseError(f"{meta_path}: no frames listed")
     axes = meta.get("camera_axes", "opengl")
-    if axes not in ("opengl", "opencv", "OpenGL", "OpenCV"):
+    if not isinstance(axes, str) or axes.lower() not in ("opengl", "opencv"):
         raise VoxfuseError(f"{meta_path}: camera_axes must be 'opengl' or 'opencv', got {axes!r}")
     axes = axes.lower()
     depth_scale = json_number(meta.get("depth_unit_scale_factor", 1e-3), str(meta_path), "depth_unit_scale_factor", positive=True)

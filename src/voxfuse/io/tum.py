@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import VoxfuseError
 from ..types import Capture, ImuSamples
-from .common import holdout_splits, read_numeric_rows, scale_intrinsics
+from .common import holdout_splits, read_numeric_rows, read_text_lines, rotations_from_quaternions, scale_intrinsics
 from .images import downscale_depth, downscale_image, read_depth, read_rgb
 
 ASSOCIATION_TOLERANCE_S = 0.02
@@ -28,9 +28,7 @@ DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)
 
 
 def _lines(path: Path):
-    if not path.is_file():
-        raise VoxfuseError(f"{path}: file not found")
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text_lines(path), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
             yield lineno, line.split()
@@ -53,7 +51,7 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise VoxfuseError(f"{path} line {linenos[int(np.argmax(bad))]}: NaN or infinite values")
     _increasing(path, linenos, rows[:, 0])
     pose = np.tile(np.eye(4), (len(rows), 1, 1))
-    pose[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    pose[:, :3, :3] = rotations_from_quaternions(rows[:, 4:8], path, linenos)
     pose[:, :3, 3] = rows[:, 1:4]
     return rows[:, 0], pose
 
@@ -76,7 +74,13 @@ def _file_list(folder: Path, name: str) -> tuple[np.ndarray, list[Path]]:
         f = folder / parts[1]
         if not f.is_file():
             raise VoxfuseError(f"{path} line {lineno}: listed file {parts[1]} does not exist")
-        times.append(float(parts[0]))
+        try:
+            t = float(parts[0])
+        except ValueError:
+            t = float("nan")
+        if not np.isfinite(t):
+            raise VoxfuseError(f"{path} line {lineno}: the timestamp '{parts[0]}' is not a finite number")
+        times.append(t)
         files.append(f)
         linenos.append(lineno)
     if not files:

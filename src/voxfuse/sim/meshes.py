@@ -54,9 +54,9 @@ def load_mesh(path: Path, up: str = "y", normalize: bool = True) -> ColoredMesh:
         raise VoxfuseError(f"{path}: file not found")
     try:
         loaded = trimesh.load(path, force="scene", process=False)
-    except Exception as exc:
+        parts = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if isinstance(loaded, trimesh.Scene) else [loaded]
+    except Exception as exc:  # trimesh raises many types on malformed files (parsing and scene assembly)
         raise VoxfuseError(f"{path}: cannot read mesh ({exc})") from None
-    parts = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if isinstance(loaded, trimesh.Scene) else [loaded]
     parts = [p for p in parts if len(p.faces) > 0]
     if not parts:
         raise VoxfuseError(f"{path}: the mesh has no faces")
@@ -67,6 +67,9 @@ def load_mesh(path: Path, up: str = "y", normalize: bool = True) -> ColoredMesh:
         colors.append(_vertex_colors(p))
         offset += len(p.vertices)
     mesh = ColoredMesh(np.concatenate(verts), np.concatenate(faces), np.concatenate(colors))
+    if mesh.faces.min() < 0 or mesh.faces.max() >= len(mesh.vertices):
+        raise VoxfuseError(f"{path}: a face refers to vertex {int(mesh.faces.max() if mesh.faces.min() >= 0 else mesh.faces.min())}, "
+                           f"outside 0..{len(mesh.vertices) - 1}")
     if not np.all(np.isfinite(mesh.vertices)):
         raise VoxfuseError(f"{path}: vertex coordinates contain NaN or infinite values")
     if up == "z":
