@@ -64,9 +64,24 @@ def test_visible_marching_matches_march_then_weight_mask():
     w = composite_weights(sigma * every.deltas.double(), every.ray_ids, len(rays))
     ref = every.select(w >= threshold)
     assert 0 < len(ref) < len(every)  # the threshold removes samples, some remain
-    near_threshold = (w - threshold).abs() < 1e-5
-    # Equal except, at most, samples within rounding of the threshold.
-    assert abs(len(fast) - len(ref)) <= int(near_threshold.sum())
-    if len(fast) == len(ref):
-        assert torch.equal(fast.ray_ids, ref.ray_ids)
-        torch.testing.assert_close(fast.t, ref.t)
+    # Compare the kept samples as sets of lattice points (ray, t): every fast sample is a reference
+    # lattice point, and the two sets are equal except, at most, points whose weight is within
+    # float32 rounding of the threshold (the fast pass composites in float32, the reference in float64).
+    fast_idx = lattice_index(fast, every, tol=1e-4 * 0.02)
+    assert np.all(fast_idx >= 0), "a fast sample is not on the reference lattice"
+    ref_idx = np.flatnonzero((w >= threshold).numpy())
+    differ = np.setxor1d(fast_idx, ref_idx)
+    near_threshold = np.flatnonzero(((w - threshold).abs() < 1e-5).numpy())
+    assert np.all(np.isin(differ, near_threshold)), f"{len(differ)} samples differ, not all near the threshold"
+    assert len(differ) <= max(2, 0.01 * len(ref_idx))
+
+
+def lattice_index(samples, lattice, tol: float) -> np.ndarray:
+    """Index in ``lattice`` (packed samples sorted by ray then t) of each sample with the same ray
+    and a t within ``tol``; -1 where there is none."""
+    span = 1e3  # larger than any t here, so (ray, t) -> ray * span + t keeps the packed order
+    keys = lattice.ray_ids.numpy() * span + lattice.t.double().numpy()
+    query = samples.ray_ids.numpy() * span + samples.t.double().numpy()
+    pos = np.clip(np.searchsorted(keys, query), 1, len(keys) - 1)
+    nearest = np.where(np.abs(keys[pos - 1] - query) <= np.abs(keys[pos] - query), pos - 1, pos)
+    return np.where(np.abs(keys[nearest] - query) <= tol, nearest, -1)

@@ -35,11 +35,42 @@ def _params(run_dir):
     return state["field"]["density"], state["field"]["features"], state["field"]["mlp"]
 
 
+def _state_differences(a, b, path="state") -> list[str]:
+    """Where two checkpoint states differ (tensors and arrays exactly), skipping wall-clock seconds."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if a.keys() != b.keys():
+            return [f"{path}: keys {sorted(a)} vs {sorted(b)}"]
+        return [d for k in a if k != "seconds" for d in _state_differences(a[k], b[k], f"{path}.{k}")]
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return [f"{path}: length {len(a)} vs {len(b)}"]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _state_differences(x, y, f"{path}[{i}]")]
+    if isinstance(a, torch.Tensor):
+        same = isinstance(b, torch.Tensor) and a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
+    elif isinstance(a, np.ndarray):
+        same = isinstance(b, np.ndarray) and a.shape == b.shape and np.array_equal(a, b)
+    else:
+        same = type(a) is type(b) and a == b
+    return [] if same else [path]
+
+
 def test_same_seed_same_result(tmp_path, tiny_capture):
-    for name in ("a", "b"):
-        trainer.fit(tiny_capture, tiny_config(60), tmp_path / name, show_progress=False)
-    for x, y in zip(_params(tmp_path / "a")[:2], _params(tmp_path / "b")[:2]):
-        assert torch.equal(x, y)
+    """The whole saved state repeats under a seed: grids, decoder, background, occupancy, optimiser
+    moments, random generator, history (all but wall-clock seconds); another seed changes it."""
+    cfg = tiny_config(60)
+    cfg.train = dataclasses.replace(cfg.train, background="learned")  # so the background is fitted, too
+    other = tiny_config(60)
+    other.train = dataclasses.replace(cfg.train, seed=1)
+    for name, c in (("a", cfg), ("b", cfg), ("other_seed", other)):
+        trainer.fit(tiny_capture, c, tmp_path / name, show_progress=False)
+    a, b, c = (load_checkpoint(tmp_path / name) for name in ("a", "b", "other_seed"))
+    for key in ("field", "background", "occupancy", "opt_density", "opt_dense", "rng", "it", "history"):
+        assert key in a  # the comparison covers every part of the state
+    assert _state_differences(a, b) == []
+    differ = set(_state_differences(a, c))
+    for part in ("state.field.density", "state.field.features", "state.field.mlp.feature_in.weight",
+                 "state.background.logits", "state.rng.state.state"):
+        assert part in differ, f"{part} does not depend on the seed"
 
 
 def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_capture, monkeypatch):

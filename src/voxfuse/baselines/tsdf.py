@@ -15,8 +15,11 @@ def tsdf_fuse(capture: Capture, indices, voxel_size: float, trunc_voxels: float 
               depth_max: float = 10.0) -> trimesh.Trimesh:
     """Integrate depth + colour of the frames ``indices``; return the extracted coloured mesh.
 
-    ``weight_threshold`` is the minimum integration weight of a surface voxel (Open3D's default of 3
-    leaves holes when few views see a surface).
+    ``weight_threshold`` is the minimum integration weight of a surface voxel, i.e. the number of
+    frames that saw it (each integration adds 1): 1 keeps surfaces seen once. Open3D keeps voxels
+    whose weight is strictly above its threshold, so it is passed ``weight_threshold - 0.5``
+    (Open3D's default of 3 would need 4 views and leaves holes when few views see a surface).
+    Frames without valid depth in ``(0, depth_max)`` are skipped (Open3D aborts on them).
     """
     if capture.depths is None:
         raise VoxfuseError(f"{capture.source}: the capture has no depth; TSDF fusion needs depth maps")
@@ -28,7 +31,11 @@ def tsdf_fuse(capture: Capture, indices, voxel_size: float, trunc_voxels: float 
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=((1), (1), (3)), voxel_size=voxel_size, block_resolution=8, block_count=100_000, device=device,
     )
+    fused = 0
     for i in indices:
+        if not np.any((capture.depths[i] > 0) & (capture.depths[i] < depth_max)):
+            continue
+        fused += 1
         fx, fy, cx, cy = capture.intrinsics[i]
         intr = o3c.Tensor(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), o3c.float64)
         extr = o3c.Tensor(np.linalg.inv(capture.world_from_cam[i]), o3c.float64)  # cam_from_world
@@ -36,7 +43,9 @@ def tsdf_fuse(capture: Capture, indices, voxel_size: float, trunc_voxels: float 
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(capture.images[i], np.float32)))
         coords = vbg.compute_unique_block_coordinates(depth, intr, extr, 1.0, depth_max, trunc_voxels)
         vbg.integrate(coords, depth, color, intr, extr, 1.0, depth_max, trunc_voxels)
-    mesh = vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
+    if fused == 0:
+        raise VoxfuseError(f"{capture.source}: TSDF fusion produced an empty mesh (no frame has valid depth below {depth_max} m)")
+    mesh = vbg.extract_triangle_mesh(weight_threshold=weight_threshold - 0.5).to_legacy()
     verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     if len(faces) == 0:
         raise VoxfuseError(f"{capture.source}: TSDF fusion produced an empty mesh (voxel size {voxel_size} too large or no valid depth?)")

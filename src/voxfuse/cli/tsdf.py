@@ -19,7 +19,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("capture", type=Path)
     p.add_argument("--out", type=Path, required=True, metavar="MESH.ply")
     p.add_argument("--voxel-size", type=float, default=0.01, metavar="V", help="voxel size in capture units (m)")
-    p.add_argument("--weight-threshold", type=float, default=1.0, help="minimum integration weight of a surface voxel")
+    p.add_argument("--weight-threshold", type=float, default=1.0, help="frames that must see a surface voxel (default 1: surfaces seen once are kept)")
     p.add_argument("--format", choices=sorted(FORMATS))
     p.add_argument("--downscale", type=int, default=1, metavar="N")
     p.set_defaults(run=run)
