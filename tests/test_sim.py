@@ -11,7 +11,7 @@ from voxfuse.errors import VoxfuseError
 from voxfuse.io import load_capture
 from voxfuse.io.euroc import read_euroc_imu
 from voxfuse.io.tum import read_tum_trajectory
-from voxfuse.sensors.depth_noise import axial_sigma, kinect_depth
+from voxfuse.sensors.depth_noise import KINECT_V1, axial_sigma, kinect_depth, quantise_depth
 from voxfuse.sensors.imu import integrate_gyro
 from voxfuse.sim.checks import depth_reprojection_error, imu_integration_error
 from voxfuse.sim.meshes import load_mesh
@@ -71,12 +71,43 @@ def test_kinect_noise_grows_with_distance_and_drops_grazing_pixels():
     rng = np.random.default_rng(0)
     near, far = np.full((64, 64), 1.0), np.full((64, 64), 3.0)
     facing = np.ones((64, 64))
-    n_near, n_far = kinect_depth(near, facing, 500.0, rng), kinect_depth(far, facing, 500.0, rng)
+    n_near, n_far = kinect_depth(near, facing, rng), kinect_depth(far, facing, rng)
     inner = (slice(1, -1), slice(1, -1))
     assert np.std(n_near[inner]) < np.std(n_far[inner])
-    assert abs(np.std(n_far[inner]) - axial_sigma(3.0)) < 0.5 * axial_sigma(3.0) + 0.01  # plus quantisation
-    grazing = kinect_depth(near, np.full((64, 64), 0.05), 500.0, rng)
+    # at 3 m: axial 1.6 cm, steps of 2.6 cm (quantisation adds step / sqrt(12) = 0.75 cm)
+    expected = np.hypot(axial_sigma(3.0), KINECT_V1.depth_step(3.0) / np.sqrt(12))
+    assert abs(np.std(n_far[inner]) - expected) < 0.25 * expected
+    grazing = kinect_depth(near, np.full((64, 64), 0.05), rng)
     assert not grazing.any()
+
+
+def test_disparity_quantisation_worked_example():
+    assert quantise_depth(np.array([1.6]))[0] == pytest.approx(43.5 / 27.25)  # d = 27.1875 px -> 27.25 px
+    assert KINECT_V1.depth_step(1.6) == pytest.approx(2.56 / 348.0)  # 7.4 mm
+    assert quantise_depth(np.array([0.0, -1.0])).tolist() == [0.0, 0.0]
+
+
+def test_simulated_kinect_depth_is_quantised_at_the_sensor_focal_not_the_render_focal(toy_mesh_path):
+    """Renders of 32 and 128 pixels (focal 34 and 137 px) both hold depths on the Kinect's native
+    disparity lattice (f = 580 px, b = 7.5 cm, 1/8 px), with its steps of z^2 / 348 m, as a real
+    640x480 stream downscaled to those sizes would."""
+    mesh = load_mesh(toy_mesh_path)
+    fb = KINECT_V1.focal_px * KINECT_V1.baseline_m
+    for size in (32, 128):
+        cfg = SimConfig(views=3, width=size, height=size, trajectory="sphere", depth_noise="kinect")
+        f_render = 0.5 * size / np.tan(np.radians(cfg.fov_deg) / 2)
+        assert abs(f_render - KINECT_V1.focal_px) > 400  # the render's focal is far from the sensor's
+        depth = simulate(mesh, cfg).capture.depths
+        z = depth[depth > 0].astype(np.float64)
+        assert len(z) > 200
+        eighths = fb / z * KINECT_V1.subpixel  # native disparity in 1/8 px: an integer
+        np.testing.assert_allclose(eighths, np.round(eighths), atol=2e-3)
+        render_eighths = f_render * KINECT_V1.baseline_m / z * KINECT_V1.subpixel
+        assert np.mean(np.abs(render_eighths - np.round(render_eighths)) < 2e-3) < 0.1  # not the render's lattice
+        if size == 128:  # enough pixels to fill neighbouring levels: the gaps are the native steps
+            levels = np.unique(z)
+            ratio = np.diff(levels) / KINECT_V1.depth_step(levels[:-1])
+            assert np.median(ratio) == pytest.approx(1.0, abs=0.05)
 
 
 def test_capture_files_round_trip(tmp_path, toy_mesh_path):

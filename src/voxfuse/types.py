@@ -68,8 +68,11 @@ class Capture:
         bounds: optional ``[2, 3]`` axis-aligned box (lo, hi) that holds the scene.
         frame_names: one name (file stem) per frame, used in reports.
         source: a short description of where the capture came from (format and folder).
-        masks: optional bool ``[N, H, W]``, True where the scene (the object) is, False where the
-            background shows through.
+        masks: optional bool ``[N, H, W]`` object masks: True where the first surface along the
+            pixel's ray is the object; False where the background shows through and where something
+            else is nearer (the simulator's occluder boxes and moving distractor), so an occluded
+            part of the object is False. Training uses them as an opacity target, which also pushes
+            an occluder's pixels (and the object behind them, along those rays) towards transparency.
         imu: optional IMU stream; imu_from_cam: 4x4 extrinsic; gravity_world: 3-vector (m/s^2).
     """
 

@@ -69,7 +69,7 @@ class SimConfig:
 @dataclass
 class SimOutput:
     capture: Capture
-    masks: np.ndarray  # [N, H, W] bool, the object only
+    masks: np.ndarray  # [N, H, W] bool: the object is the nearest surface (False where an occluder or the distractor hides it)
     normals: np.ndarray  # [N, H, W, 3] world normals (0 where nothing was hit)
     imu_world_from_body: np.ndarray | None  # [n_imu, 4, 4] ground-truth world_from_imu
     imu_truth: tuple[np.ndarray, np.ndarray] | None  # noise-free (gyro, accel)
@@ -189,7 +189,7 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
         z = np.where(np.isfinite(hits.t), hits.t * dir_z_cam, 0.0).reshape(cfg.height, cfg.width)
         if cfg.depth_noise == "kinect":
             cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)).reshape(z.shape)
-            z = kinect_depth(z, cos_inc, f, rng)
+            z = kinect_depth(z, cos_inc, rng)  # quantised at the Kinect's native 580 px, not the render's f
         if k in dropped:
             z = drop_depth(z, dropout_rng)
         images.append(rgb.reshape(cfg.height, cfg.width, 3))
