@@ -217,7 +217,7 @@ def garbage(path: Path) -> None:
 def test_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys, damage):
     save_checkpoint(tmp_path, _fake_state(1))
     save_checkpoint(tmp_path, _fake_state(2))
-    assert load_checkpoint(tmp_path)["it"] == 2 and load_checkpoint(tmp_path / "")["it"] == 2
+    assert load_checkpoint(tmp_path)["it"] == 2
     assert torch.load(tmp_path / PREVIOUS_NAME, weights_only=False)["it"] == 1
     damage(tmp_path / CHECKPOINT_NAME)
     capsys.readouterr()
