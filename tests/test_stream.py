@@ -400,7 +400,7 @@ def test_online_tracking_follows_the_batch_tracker_frame_by_frame():
     the ground truth."""
     import dataclasses
 
-    from voxfuse.online.tracking import OdometryTracking
+    from voxfuse.online.tracking import ONLINE_TRACKER, OdometryTracking
     from voxfuse.poses.tracker import track
 
     folder, n = shared_data("rgbd_7scenes_redkitchen"), 20
@@ -411,7 +411,7 @@ def test_online_tracking_follows_the_batch_tracker_frame_by_frame():
     cap = dataclasses.replace(cap, images=cap.images[:n], depths=cap.depths[:n], world_from_cam=cap.world_from_cam[:n],
                               intrinsics=cap.intrinsics[:n], frame_names=cap.frame_names[:n],
                               splits={"train": np.arange(n), "test": np.arange(n)})
-    batch = track(cap, fps=15.0)
+    batch = track(cap, ONLINE_TRACKER, fps=15.0)
     assert [r.status for r in results] == [f.status for f in batch.frames] == ["tracked"] * n
     poses = np.stack([r.world_from_cam for r in results])
     np.testing.assert_allclose(poses, batch.world_from_cam, atol=5e-3)

@@ -6,7 +6,8 @@ of the IMU samples received since the previous frame, applied to the fused state
 gyroscope, constant velocity), align the frame (Open3D RGB-D odometry) to the current keyframe's
 model image, or to a ray cast of the whole fused TSDF from the prediction after a failure or a
 large motion (re-localisation), fuse the alignment with the IMU in the iSAM2 graph, integrate
-accepted frames into the TSDF and move the tracking keyframe by motion and overlap. Status:
+keyframes (all accepted frames with ``integrate_all``) into the TSDF and move the tracking keyframe
+by motion and overlap. Status:
 ``tracked``, ``imu-only`` (rejected alignment, the IMU carried the pose) or ``lost``.
 
 Online differences from the batch tracker: the first frame's pose is the source's own (the gauge,
@@ -29,12 +30,17 @@ from .stream import TrackedPose
 
 IMU_KEEP_S = 2.0  # IMU samples older than this before the last frame are dropped
 
+#: Online, only keyframes are fused into the tracking TSDF (the batch tracker fuses every accepted
+#: frame): measured on 120 redkitchen frames at 160x120, 36 instead of 70 ms a frame (busy CPU) for
+#: 2.8 instead of 2.5 cm position RMSE.
+ONLINE_TRACKER = TrackerConfig(integrate_all=False)
+
 
 class OdometryTracking:
     """Frame-to-model RGB-D odometry (+ IMU) one frame at a time (module docstring)."""
 
     def __init__(self, source, cfg: TrackerConfig | None = None, use_imu: bool = True):
-        self.cfg = cfg or TrackerConfig()
+        self.cfg = cfg or ONLINE_TRACKER
         self.imu_from_cam = getattr(source, "imu_from_cam", None)
         self.gravity_world = getattr(source, "gravity_world", None)
         self.want_imu = use_imu and self.imu_from_cam is not None and self.gravity_world is not None
