@@ -45,7 +45,7 @@ def test_refuses_to_overwrite_a_run(tmp_path, nerfstudio_dir, capsys):
 
 
 def test_demo_runs_end_to_end(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path / "demo"), "--max-seconds", "8", "--views", "10", "--size", "24"]) == 0
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--iters", "400", "--views", "10", "--size", "24"]) == 0
     out = capsys.readouterr().out
     assert "demo summary" in out
     assert (tmp_path / "demo" / "run" / "metrics.json").is_file()

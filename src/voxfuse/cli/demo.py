@@ -21,7 +21,8 @@ def add_parser(sub, name: str) -> None:
         "render an orbit. Everything goes under --out.",
     )
     p.add_argument("--out", type=Path, default=Path("demo_output"), metavar="DIR")
-    p.add_argument("--max-seconds", type=float, default=60.0, metavar="S")
+    p.add_argument("--max-seconds", type=float, default=60.0, metavar="S", help="training budget (default 60 s)")
+    p.add_argument("--iters", type=int, metavar="N", help="train for N iterations instead of a time budget")
     p.add_argument("--views", type=int, default=48)
     p.add_argument("--size", type=int, default=64, help="image width and height in pixels")
     p.set_defaults(run=run)
@@ -42,7 +43,8 @@ def run(args) -> int:
         (run_dir / "checkpoint.pt").unlink()  # the demo always starts afresh
     write_nerfstudio(render_capture(args.views, args.size), capture_dir)
     print(f"generated {args.views} RGB-D views at {args.size}x{args.size} in {capture_dir}")
-    train_args = _parse(train_cmd, ["train", str(capture_dir), "--out", str(run_dir), "--max-seconds", str(args.max_seconds)])
+    budget = ["--iters", str(args.iters)] if args.iters else ["--max-seconds", str(args.max_seconds)]
+    train_args = _parse(train_cmd, ["train", str(capture_dir), "--out", str(run_dir)] + budget)
     code = train_cmd.run(train_args)  # 3 = the field collapsed: still evaluated and shown, then reported
     m = evaluate_run(run_dir)
     render_cmd.run(_parse(render_cmd, ["render", str(run_dir), "--out", str(out / "orbit"), "--orbit", "24"]))

@@ -55,7 +55,7 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--robust-trim", type=float, metavar="Q",
                    help="leave each batch's worst fraction Q of rays out of the photometric loss (0 = off)")
     p.add_argument("--view", action="store_true",
-                   help="watch the fit in a web browser (the viewer of `voxfuse view`, updated every second; it "
+                   help="watch the fit in a web browser (the viewer of `voxfuse view`, updated every 3 s; it "
                    "stays open after training until Ctrl-C)")
     p.add_argument("--port", type=int, default=8080, metavar="P", help="viewer port with --view (default 8080)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

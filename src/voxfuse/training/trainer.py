@@ -42,7 +42,7 @@ from .robust import FrameAppearance, trimmed_photometric_loss
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
 MIN_OCCUPIED_CELLS = 27  # fewer occupied cells than this at a growth: the box is kept, not tightened
 LOG_EVERY_S = 10.0
-OBSERVE_EVERY_S = 1.0  # how often an observer (the live viewer) is handed the scene and the curves
+OBSERVE_EVERY_S = 3.0  # how often an observer (the live viewer) is handed the scene and the curves (each hand-over costs the viewer a full frame)
 COLLAPSE_CHECK_RAYS = 8192
 
 
