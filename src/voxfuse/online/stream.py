@@ -41,7 +41,7 @@ from ..training.losses import psnr_from_mse
 from ..training.trainer import compile_kernels, state_dict
 from .keyframes import KeyframeConfig, KeyframeSelector
 from .mapper import Keyframe, Mapper, MapperConfig, round_rows, stream_run_config, warmup_capture
-from .sources import Frame, FrameFailed, ImuReading
+from .sources import Frame, FrameFailed, ImuReading, WallClock
 
 END = object()  # queue sentinel: no more events
 MAPPED_STATUSES = ("given", "tracked")  # poses good enough to map from
@@ -295,15 +295,14 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
     wall0 = time.perf_counter()
     mcfg, kcfg, scfg = mcfg or MapperConfig(), kcfg or KeyframeConfig(), scfg or StreamConfig()
     tracker = tracker or GivenPoses()
-    clock = clock or getattr(source, "clock", None)
+    clock = clock or getattr(source, "clock", None) or WallClock()
     cfg = stream_run_config(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     log = StreamLog(quiet)
-    for note in (getattr(source, "imu_warning", None),):
-        if note:
-            log.warn(note)
+    if getattr(source, "imu_warning", None):
+        log.warn(source.imu_warning)
     index = getattr(source, "index", None)
     has_depth = index.has_depth if index is not None else True
     has_mask = index.has_masks if index is not None else False
