@@ -100,7 +100,7 @@ def evaluate_geometry(pred, gt, threshold: float | None = None, resolution: int 
     from pathlib import Path
 
     from ..export.geometry import extract_mesh
-    from ..runs import capture_of_run, load_run
+    from ..runs import load_run
     from ..voxels import voxelize
 
     pred, gt = Path(pred), Path(gt)
