@@ -4,7 +4,10 @@ Data (built by `voxfuse dataset build`, see docs/benchmarks.md): DATA/procedural
 chairs, tables, sofas from parametric parts) and DATA/real (ShapeNet / furniture meshes never used in
 training). Stages (``--stages``, default all, in this order):
 
-* ``train``: the main prior, `voxfuse prior train --max-minutes M` (frozen ImageNet encoder).
+* ``train``: the main prior, `voxfuse prior train --max-minutes M` (frozen ImageNet encoder) on two
+  torchrun processes (on this shared CPU two 1-thread processes ran 4-5x faster than one 2-thread one).
+* ``export``: copy it to models/prior_default.pt (what `--prior default` loads) and write
+  models/README.md from its record (data, steps, time, commit). `make prior` = stages train,export.
 * ``ablation``: pretrained vs randomly initialised encoder, the same number of steps each, scored on
   the real objects with 3 RGB-D views (PSNR, F-score).
 * ``feedforward``: the main prior alone from 3 RGB-D views (no per-scene optimisation) versus Open3D
@@ -45,7 +48,7 @@ from voxfuse.prior.data import PriorDataset, spread_indices  # noqa: E402
 from voxfuse.types import Capture  # noqa: E402
 from voxfuse.voxels import voxelize  # noqa: E402
 
-STAGES = ("train", "ablation", "feedforward", "views", "single", "ddp", "transfer")
+STAGES = ("train", "export", "ablation", "feedforward", "views", "single", "ddp", "transfer")
 #: Published single-view numbers, each on its own data and protocol (not comparable to ours as such).
 ANCHORS = [
     {"method": "pixelNeRF (Yu et al., CVPR 2021)", "metric": "PSNR / SSIM", "value": "26.80 / 0.910",
@@ -188,6 +191,47 @@ def transfer(prior: Path, dataset: Path, work: Path, budgets: list[float]) -> di
     return {"status": "run", "rows": rows}
 
 
+def export_default(run: Path, minutes: float) -> dict:
+    """models/prior_default.pt (<= 30 MB) and models/README.md saying how it was trained."""
+    import shutil
+
+    import torch
+
+    models = REPO / "models"
+    models.mkdir(exist_ok=True)
+    shutil.copyfile(run / "prior.pt", models / "prior_default.pt")
+    payload = torch.load(models / "prior_default.pt", weights_only=True)
+    meta, cfg = payload["meta"], payload["config"]
+    size_mb = (models / "prior_default.pt").stat().st_size / 1e6
+    if size_mb > 30:
+        raise SystemExit(f"models/prior_default.pt is {size_mb:.1f} MB (limit 30)")
+    summary = json.loads((run / "train_summary.json").read_text())
+    lines = [
+        "# models/", "",
+        "`prior_default.pt`: the learned few-view prior that `--prior default` loads (`voxfuse prior eval default ...`,",
+        "`voxfuse.prior.predict.initial_field_from_prior('default', capture, grid_config)`). Format: a voxfuse prior",
+        f"file, version {payload['version']} (see `src/voxfuse/prior/checkpoint.py`), {size_mb:.1f} MB.", "",
+        "## How it was trained", "",
+        f"- command: `python benchmarks/prior.py --stages train,export --minutes {minutes:g}` (= `make prior`), i.e.",
+        f"  `torchrun --nproc-per-node {meta['world_size']} -m voxfuse prior train --dataset bench_output/prior_data/procedural "
+        f"--frozen --grid {cfg['grid']} --max-minutes {minutes:g}`",
+        f"- data: {meta['n_train_objects']} procedural objects ({', '.join(meta['categories'])}; the 'train' split of "
+        "`voxfuse dataset build --procedural chair=300,table=300,sofa=300 --trajectory sphere --views 24 --size 128 "
+        "--depth-noise kinect`); no real mesh was used in training",
+        f"- {meta['steps']} steps of {meta['global_batch']} objects ({meta['objects_seen']} object examples), "
+        f"{meta['seconds'] / 60:.1f} min of wall time on {meta['world_size']} processes, "
+        f"{summary['objects_per_s']:.2f} objects/s, on this project's 2-core CPU shared with other jobs",
+        f"- network: EfficientNet-Lite0 with its ImageNet weights (frozen: {cfg['frozen']}), strides {cfg['strides']}, "
+        f"{cfg['grid']}^3 grid, box {cfg['box_ratio']} x the camera distance; 1 to {meta['train_config']['views']} input "
+        f"views per example (RGB only with probability {meta['train_config']['rgb_only_prob']})",
+        f"- final target-view PSNR (EMA, training objects): {summary['final_psnr_ema']} dB",
+        f"- code: commit {meta['commit']}, {meta['date']}", "",
+        "Scores on held-out real meshes: docs/benchmarks.md, section \"Learned prior\".", "",
+    ]
+    (models / "README.md").write_text("\n".join(lines))
+    return {"size_mb": round(size_mb, 2), "steps": meta["steps"], "commit": meta["commit"]}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path("bench_output/prior_data"))
@@ -209,6 +253,8 @@ def main() -> None:
     common = ["--frozen", "--grid", str(args.grid)]
     if "train" in stages:
         result["train"] = train(procedural, main_prior, [*common, "--max-minutes", str(args.minutes), "--max-steps", "1000000"])
+    if "export" in stages:
+        result["export"] = export_default(main_prior, args.minutes)
     if "ablation" in stages:
         abl = {}
         for name, flag in (("pretrained", []), ("random_init", ["--no-pretrained"])):

@@ -117,7 +117,7 @@ def run_eval(args) -> int:
         geo = f", F-score {o['fscore']:.3f}, IoU32 {o['iou_32']:.3f}" if not args.no_geometry and o.get("fscore") is not None else ""
         print(f"K={k} ({res['inputs']}): {o['n_objects']} objects, PSNR {o['psnr']:.2f} dB, SSIM {o['ssim']:.3f}, "
               f"MSE {o['mse']:.4f} (0-255: {o['mse_255']:.1f}), MAE {o['mae']:.4f}{geo}, "
-              f"{o['predict_seconds']:.3f} s per prediction")
+              f"{o['predict_seconds_median']:.3f} s per prediction (median)")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results if len(results) > 1 else next(iter(results.values())), indent=2))

@@ -117,11 +117,13 @@ def evaluate_prior(prior, dataset: Path, views: int, split: str = "test", target
             sheet_rows.append(_sheet_row(frames["images"], tgt["images"][0], first, (h, w)))
     keys = IMAGE_KEYS + (GEOMETRY_KEYS if geometry else ()) + ("predict_seconds",)
     per_category = {c: _means([r for r in rows if r["category"] == c], keys) for c in ds.categories()}
+    overall = _means(rows, keys)
+    overall["predict_seconds_median"] = float(np.median([r["predict_seconds"] for r in rows]))  # the first pays the warm-up
     result = {
         "prior": loaded.path, "prior_meta": loaded.meta, "dataset": str(Path(dataset).resolve()), "split": split,
         "views": views, "inputs": "RGB" if rgb_only else "RGB-D (where the capture has depth)", "targets_per_object": targets,
         "pixel_scale": "0-1; *_255 keys on 0-255", "fscore_threshold": "1% of the ground-truth bounding-box diagonal",
-        "overall": _means(rows, keys), "per_category": per_category, "objects": rows,
+        "overall": overall, "per_category": per_category, "objects": rows,
     }
     if sheet is not None and sheet_rows:
         width = max(r.shape[1] for r in sheet_rows)

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -128,7 +129,9 @@ def _optimiser(net: PriorNet, tcfg: PriorTrainConfig) -> torch.optim.Adam:
     return torch.optim.Adam(groups)
 
 
+@lru_cache(maxsize=1)
 def git_commit() -> str:
+    """The source commit, read once per process (when training starts: the code that trains)."""
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
                              text=True, timeout=5)
@@ -211,6 +214,7 @@ def train_prior(pcfg: PriorConfig, tcfg: PriorTrainConfig, out_dir: Path, resume
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps({"prior": pcfg.to_dict(), "train": tcfg.to_dict(),
                                                           "world_size": d.world}, indent=2))
+    git_commit()
     writer = BackgroundCheckpointer(out_dir) if d.main else None
     use_bar = d.main and (show_progress is True or (show_progress is None and sys.stderr.isatty()))
     log_lines = d.main and show_progress is None and not use_bar
