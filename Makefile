@@ -33,6 +33,12 @@ bench: $(STAMP)
 	$(PY) benchmarks/simulator.py --out bench_output
 	$(PY) benchmarks/chairs.py --out bench_output
 	$(PY) benchmarks/redkitchen_geometry.py --out bench_output
+	$(PY) benchmarks/cold_start.py --out bench_output
+	$(PY) benchmarks/refine_poses.py --out bench_output
+	$(PY) benchmarks/euroc_imu.py --out bench_output
+	$(PY) benchmarks/tracking.py --out bench_output/tracking
+	$(PY) benchmarks/stream.py --out bench_output
+	$(PY) benchmarks/viewer.py --out bench_output
 
 clean:
 	rm -rf $(VENV) demo_output bench_output
