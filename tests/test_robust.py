@@ -21,7 +21,7 @@ def test_appearance_starts_at_the_identity_and_learns_a_gain():
     rgb = torch.rand(64, 3)
     rows = torch.tensor([0, 1]).repeat(32)
     torch.testing.assert_close(app.apply(rgb, rows), rgb)
-    assert float(app.penalty()) == 0.0
+    assert float(app.penalty().detach()) == 0.0
     target = torch.where((rows == 1)[:, None], 0.5 * rgb, rgb)  # frame 1 is half as bright
     for _ in range(300):
         ((app.apply(rgb, rows) - target) ** 2).mean().backward()
