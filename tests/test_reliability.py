@@ -115,9 +115,11 @@ def _voxfuse() -> list[str]:
 
 # --- kill -9 and resume ----------------------------------------------------------------------------
 
-KILL_ITERS = 80
-CHECKPOINT_EVERY_S = 0.5
-KILL_AFTER_CHECKPOINTS = 4
+# Enough iterations that the run is still going after a few checkpoints on a fast machine (measured
+# here: 400 iterations in 2.0 s of loop), so the kill lands mid-run whatever the speed.
+KILL_ITERS = 600
+CHECKPOINT_EVERY_S = 0.2
+KILL_AFTER_CHECKPOINTS = 3
 
 
 def _train_cmd(capture: Path, out: Path, resume: bool = False) -> list[str]:
