@@ -382,3 +382,35 @@ def test_eval_scores_held_out_objects_per_category(tiny_prior, tiny_dataset, tmp
         from voxfuse.prior.evaluate import evaluate_prior
 
         evaluate_prior(tiny_prior, tiny_dataset, views=6)
+
+
+# --- voxfuse train --prior ---------------------------------------------------------------------------
+
+
+def test_train_from_the_prior(tiny_prior, tiny_capture, nerfstudio_dir, tmp_path, capsys):
+    from voxfuse.evaluation.evaluate import evaluate_scene
+    from voxfuse.io import load_capture
+    from voxfuse.runs import load_run
+
+    common = ["train", str(nerfstudio_dir), "--preset", "tiny", "--quiet", "--prior", str(tiny_prior)]
+    # --iters 0: the run is the prediction itself, and eval takes it like any run.
+    assert main(common + ["--out", str(tmp_path / "p0"), "--iters", "0"]) in (0, 3)  # 3: a 3-step prior may be judged collapsed
+    scene, cfg, state = load_run(tmp_path / "p0")
+    expected, _ = initial_field_from_prior(tiny_prior, load_capture(nerfstudio_dir), cfg.grid)
+    assert state["it"] == 0 and state["grown"] == 1 and scene.field.use_decoder
+    assert cfg.grid.n_features == TINY_FIELD.n_features and cfg.train.prior == str(tiny_prior.resolve() / "prior.pt")
+    assert torch.equal(scene.field.density, expected.density) and torch.equal(scene.field.features, expected.features)
+    assert main(["eval", str(tmp_path / "p0")]) == 0
+    # A short fit from it: the coarse phase is skipped, the grid grows, the test views get better.
+    assert main(common + ["--out", str(tmp_path / "p60"), "--iters", "60", "--batch-rays", "512"]) == 0
+    fitted, _, state = load_run(tmp_path / "p60")
+    assert state["it"] == 60 and state["grown"] > 1
+    capture = load_capture(nerfstudio_dir)
+    assert evaluate_scene(fitted, capture)[0]["psnr"] > evaluate_scene(scene, capture)[0]["psnr"] + 1.0
+    assert json.loads((tmp_path / "p60" / "train_summary.json").read_text())["prior"] == cfg.train.prior
+    capsys.readouterr()
+    # Options that contradict the prior, and --iters 0 without one, are refused with one line.
+    assert main(["train", str(nerfstudio_dir), "--out", str(tmp_path / "e1"), "--iters", "0"]) == 2
+    assert main(common + ["--out", str(tmp_path / "e2"), "--bbox", "0", "0", "0", "1", "1", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--iters 0 without --prior" in err and "--bbox" in err and "Traceback" not in err

@@ -9,9 +9,12 @@ from pathlib import Path
 
 from ..errors import VoxfuseError
 from ..io import FORMATS, load_capture
+from ..io.formats import detect_format
+from ..prior.checkpoint import resolve_prior_path
 from ..training.checkpoint import load_checkpoint
 from ..training.config import PRESETS, RunConfig, preset
 from ..training.trainer import fit
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -25,23 +28,29 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("capture", type=Path, help="capture folder (or transforms.json)")
     p.add_argument("--out", type=Path, required=True, help="run folder to create (or resume)")
     p.add_argument("--format", choices=sorted(FORMATS), help="force a format instead of detecting it")
-    p.add_argument("--downscale", type=int, default=1, metavar="N", help="resize images, depth and intrinsics by 1/N")
-    p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds of training")
-    p.add_argument("--iters", type=int, metavar="N", help="stop after N iterations (default %d)" % RunConfig().train.iters)
-    p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (runs bounded by --iters repeat exactly)")
+    p.add_argument("--downscale", type=options.count(), metavar="N",
+                   help="resize images, depth and intrinsics by 1/N (default 1)")
+    p.add_argument("--max-seconds", type=options.positive(), metavar="S", help="stop after S seconds of training")
+    p.add_argument("--iters", type=options.count(0), metavar="N",
+                   help="stop after N iterations (default %d; 0 only with --prior: the prior's prediction is the run)"
+                   % RunConfig().train.iters)
+    p.add_argument("--seed", type=options.seed(), metavar="K",
+                   help="random seed (default 0; runs bounded by --iters repeat exactly)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--checkpoint-every", type=float, metavar="S",
-                   help="seconds between checkpoints (default %g; a kill loses at most this much training)"
+    p.add_argument("--checkpoint-every", type=options.nonnegative(), metavar="S",
+                   help="seconds between checkpoints (default %g; 0 = as often as they can be written; a kill loses "
+                   "at most this much training)"
                    % RunConfig().train.checkpoint_every_s)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="named configuration")
-    p.add_argument("--bbox", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
-                   help="scene box in world units (default: from depth or cameras)")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration (default: default)")
+    p.add_argument("--bbox", type=options.finite(), nargs=6, action=options.Box,
+                   metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                   help="scene box in world units, each MIN below its MAX (default: from depth or cameras)")
     p.add_argument("--background", choices=["auto", "white", "black", "learned"],
                    help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned)")
-    p.add_argument("--depth-weight", type=float, help="weight of the L1 depth loss (metres)")
-    p.add_argument("--depth-seed", type=float, metavar="ALPHA",
+    p.add_argument("--depth-weight", type=options.nonnegative(), help="weight of the L1 depth loss (metres)")
+    p.add_argument("--depth-seed", type=options.fraction(below_one=True), metavar="ALPHA",
                    help="start the density at step opacity ALPHA around the measured depth (0 = off, the default)")
-    p.add_argument("--batch-rays", type=int, help="rays per iteration")
+    p.add_argument("--batch-rays", type=options.batch_rays(), help="rays per iteration")
     p.add_argument("--masks", choices=["auto", "on", "off"],
                    help="object-mask loss: auto (use the capture's masks if it has them, the default), on (require them), "
                    "off (ignore them: a depth camera gives no silhouettes)")
@@ -52,19 +61,23 @@ def add_parser(sub, name: str) -> None:
                    help="robust measures for changing lighting, occluders and moving objects: per-frame appearance "
                    "and a trimmed photometric loss (--appearance, --robust-trim 0.2)")
     p.add_argument("--appearance", action="store_true", help="a per-frame affine colour map (lighting changes)")
-    p.add_argument("--robust-trim", type=float, metavar="Q",
+    p.add_argument("--robust-trim", type=options.fraction(below_one=True), metavar="Q",
                    help="leave each batch's worst fraction Q of rays out of the photometric loss (0 = off)")
+    p.add_argument("--prior", metavar="PRIOR",
+                   help="start from a learned prior's prediction from the training views instead of an empty grid: "
+                   "'default' (the prior shipped in models/) or a prior file or `voxfuse prior train` folder; with "
+                   "--iters 0 the run is the prediction alone")
     p.add_argument("--view", action="store_true",
                    help="watch the fit in a web browser (the viewer of `voxfuse view`, updated every 3 s; it "
                    "stays open after training until Ctrl-C)")
-    p.add_argument("--port", type=int, default=8080, metavar="P", help="viewer port with --view (default 8080)")
+    p.add_argument("--port", type=options.port(), default=8080, metavar="P", help="viewer port with --view (default 8080)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
 
 def resolve_config(args) -> RunConfig:
-    cfg = preset(args.preset)
-    train = {"seed": args.seed}
+    cfg = preset(args.preset or "default")
+    train = {"seed": args.seed or 0}
     if args.iters is not None:
         train["iters"] = args.iters
     if args.max_seconds is not None:
@@ -86,18 +99,72 @@ def resolve_config(args) -> RunConfig:
     if args.appearance or args.robust:
         train["appearance"] = True
     if args.robust_trim is not None or args.robust:
-        trim = 0.2 if args.robust_trim is None else args.robust_trim
-        if not 0 <= trim < 1:
-            raise VoxfuseError(f"--robust-trim {trim}: expected a fraction in [0, 1)")
-        train["robust_trim"] = trim
+        train["robust_trim"] = 0.2 if args.robust_trim is None else args.robust_trim
     if args.checkpoint_every is not None:
         train["checkpoint_every_s"] = args.checkpoint_every
+    if args.prior is not None:
+        for option, value in (("--bbox", args.bbox), ("--depth-seed", args.depth_seed)):
+            if value:
+                raise VoxfuseError(f"--prior {args.prior} and {option} {value}: the prior's prediction sets the "
+                                   "starting grid and box; pass one or the other")
+        train["prior"] = str(resolve_prior_path(args.prior).resolve())
+    elif args.iters == 0:
+        raise VoxfuseError("--iters 0 without --prior would write an empty field; 0 iterations is for a prior's "
+                           "prediction alone (--prior PRIOR)")
     cfg.train = dataclasses.replace(cfg.train, **train)
     cfg.capture = str(args.capture.resolve())
     cfg.format = args.format
-    cfg.downscale = args.downscale
+    cfg.downscale = args.downscale or 1
     cfg.bbox = tuple(args.bbox) if args.bbox else None
     return cfg
+
+
+def _capture_key(path: str) -> Path:
+    """A capture folder and its transforms.json are the same capture."""
+    p = Path(path).resolve()
+    return p.parent if p.name == "transforms.json" else p
+
+
+def _preset_of(cfg: RunConfig) -> str:
+    return next((name for name in PRESETS if preset(name).grid == cfg.grid), "a grid of no preset (e.g. a prior's)")
+
+
+#: What shapes a run, as (option, whether the user gave it, its value in a RunConfig): ``--resume``
+#: continues the run as it was set up, so each of these given with another value is refused.
+RUN_SHAPE = [
+    ("CAPTURE", lambda a: True, lambda c: _capture_key(c.capture)),
+    ("--format", lambda a: a.format, lambda c: c.format or detect_format(Path(c.capture))),
+    ("--downscale", lambda a: a.downscale, lambda c: c.downscale),
+    ("--preset", lambda a: a.preset, _preset_of),
+    ("--bbox", lambda a: a.bbox, lambda c: c.bbox),
+    ("--seed", lambda a: a.seed is not None, lambda c: c.train.seed),
+    ("--batch-rays", lambda a: a.batch_rays, lambda c: c.train.batch_rays),
+    ("--depth-weight", lambda a: a.depth_weight is not None, lambda c: c.train.depth_weight),
+    ("--depth-seed", lambda a: a.depth_seed is not None, lambda c: c.train.depth_seed_alpha),
+    ("--background", lambda a: a.background, lambda c: c.train.background),
+    ("--masks", lambda a: a.masks, lambda c: c.train.masks),
+    ("--refine-poses", lambda a: a.refine_poses, lambda c: c.train.refine_poses),
+    ("--appearance", lambda a: a.appearance or a.robust, lambda c: c.train.appearance),
+    ("--robust-trim", lambda a: a.robust_trim is not None or a.robust, lambda c: c.train.robust_trim),
+    ("--prior", lambda a: a.prior, lambda c: c.train.prior),
+]
+
+
+def check_resume(args, run_cfg: RunConfig) -> None:
+    """Refuse ``--resume`` with an option that contradicts the run's config.json, naming both values
+    (only the budget, ``--iters``, ``--max-seconds`` and ``--checkpoint-every``, may change)."""
+    asked = resolve_config(args)
+    for option, given, value in RUN_SHAPE:
+        if given(args) and value(asked) != value(run_cfg):
+            fix = "give the run's capture" if option == "CAPTURE" else f"drop {option}"
+            raise VoxfuseError(f"--resume: {option} {_shown(value(asked))} contradicts the run in {args.out}, which has "
+                               f"{_shown(value(run_cfg))} (its config.json); {fix} or choose another --out")
+
+
+def _shown(value) -> str:
+    if isinstance(value, tuple):
+        return " ".join(f"{v:g}" for v in value)
+    return "none" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def run(args) -> int:
@@ -106,6 +173,7 @@ def run(args) -> int:
     if args.resume:
         resume_from = load_checkpoint(args.out)
         cfg = RunConfig.from_dict(resume_from["config"])
+        check_resume(args, cfg)
         budget = {}
         if args.iters is not None:
             budget["iters"] = args.iters

@@ -60,6 +60,9 @@ class TrainConfig:
     lr_poses: float = 2e-3
     gyro_weight: float = 1.0
     checkpoint_every_s: float = 10.0  # written on a background thread
+    # A learned prior file (voxfuse.prior): the fit starts from its prediction from the training
+    # views (the coarse phase is skipped) instead of from an empty grid. None = from scratch.
+    prior: str | None = None
 
 
 @dataclass

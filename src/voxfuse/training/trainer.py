@@ -89,30 +89,55 @@ def use_masks(capture: Capture, cfg: RunConfig) -> bool:
     return mode != "off" and capture.masks is not None and cfg.train.mask_weight > 0
 
 
-def initial_state(capture: Capture, cfg: RunConfig) -> TrainState:
+def initial_state(capture: Capture, cfg: RunConfig, start: tuple[VoxelField, Background] | None = None) -> TrainState:
+    """The state before the first iteration: an empty coarse grid on the scene box (seeded from
+    depth when asked), or ``start``, a field and background predicted by a learned prior
+    (:func:`prior_start`), which begins where the coarse phase would end (decoder on, one growth
+    counted, empty cells skipped)."""
     train_idx = capture.splits["train"]
-    bounds = np.asarray(cfg.bbox, np.float64).reshape(2, 3) if cfg.bbox else scene_bounds(capture, train_idx)
-    field = VoxelField.create(cfg.grid, bounds[0], bounds[1], seed=cfg.train.seed)
-    field.use_decoder = False  # coarse phase
-    if capture.depths is not None and cfg.train.depth_seed_alpha > 0:
-        field.seed_density(depth_points(capture, train_idx, seed=cfg.train.seed), cfg.train.depth_seed_alpha)
-    mode = cfg.train.background
+    t = cfg.train
+    if start is None:
+        bounds = np.asarray(cfg.bbox, np.float64).reshape(2, 3) if cfg.bbox else scene_bounds(capture, train_idx)
+        field = VoxelField.create(cfg.grid, bounds[0], bounds[1], seed=t.seed)
+        field.use_decoder = False  # coarse phase
+        if capture.depths is not None and t.depth_seed_alpha > 0:
+            field.seed_density(depth_points(capture, train_idx, seed=t.seed), t.depth_seed_alpha)
+    else:
+        field = start[0]
+        field.use_decoder = True
+    mode = t.background
     if mode == "auto":
         mode = "fixed" if capture.background is not None else "learned"
-    bg = {
-        "fixed": lambda: Background.fixed(capture.background),
-        "white": lambda: Background.fixed((1.0, 1.0, 1.0)),
-        "black": lambda: Background.fixed((0.0, 0.0, 0.0)),
-        "learned": Background.trainable,
-    }[mode]()
-    scene = FittedScene(field, bg, field.occupancy(0.0), RenderSettings(weight_threshold=0.0))
+    if start is not None and t.background == "auto":
+        bg = start[1]
+    else:
+        bg = {
+            "fixed": lambda: Background.fixed(capture.background),
+            "white": lambda: Background.fixed((1.0, 1.0, 1.0)),
+            "black": lambda: Background.fixed((0.0, 0.0, 0.0)),
+            "learned": Background.trainable,
+        }[mode]()
+    if start is None:
+        scene = FittedScene(field, bg, field.occupancy(0.0), RenderSettings(weight_threshold=0.0))
+    else:
+        scene = FittedScene(field, bg, field.occupancy(t.occupancy_alpha), RenderSettings(weight_threshold=t.weight_threshold))
     opt_d, opt_f = _grid_optimisers(cfg, field)
     poses = None
-    if cfg.train.refine_poses:
-        poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses, gyro=GyroPrior.from_capture(capture, train_idx))
-    appearance = FrameAppearance(len(train_idx), cfg.train.lr_appearance) if cfg.train.appearance else None
-    return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(cfg.train.seed),
-                      history=[], poses=poses, appearance=appearance, notes=[])
+    if t.refine_poses:
+        poses = PoseCorrections(capture.world_from_cam[train_idx], t.lr_poses, gyro=GyroPrior.from_capture(capture, train_idx))
+    appearance = FrameAppearance(len(train_idx), t.lr_appearance) if t.appearance else None
+    return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(t.seed),
+                      grown=0 if start is None else 1, history=[], poses=poses, appearance=appearance, notes=[])
+
+
+def prior_start(capture: Capture, cfg: RunConfig) -> tuple[VoxelField, Background]:
+    """The prior's prediction from the capture's training views (``cfg.train.prior``), as a start;
+    ``cfg.grid`` takes the prior's decoder settings so that the run reloads the same decoder."""
+    from ..prior.predict import initial_field_from_prior  # torch encoder: only imported with --prior
+
+    field, bg = initial_field_from_prior(cfg.train.prior, capture, cfg.grid)
+    cfg.grid = field.cfg
+    return field, bg
 
 
 def state_dict(state: TrainState, cfg: RunConfig) -> dict:
@@ -162,8 +187,9 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
 
 
 def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
-    """``max(it / iters, seconds / max_seconds)``: the fraction of the budget used."""
-    p = it / max(1, cfg.train.iters)
+    """``max(it / iters, seconds / max_seconds)``: the fraction of the budget used (1 with
+    ``iters == 0``)."""
+    p = it / cfg.train.iters if cfg.train.iters > 0 else 1.0  # iters 0: no training (the prior's prediction is the run)
     if cfg.train.max_seconds:
         p = max(p, seconds / cfg.train.max_seconds)
     return p
@@ -292,7 +318,7 @@ def compile_kernels(capture: Capture, cfg: RunConfig) -> float:
     t0 = time.perf_counter()
     tiny = RunConfig.from_dict(cfg.to_dict())
     tiny.grid = dataclasses.replace(tiny.grid, n_voxels_start=6**3, n_voxels_end=8**3)
-    tiny.train = dataclasses.replace(tiny.train, batch_rays=64, depth_seed_alpha=0.0, grow_at=(0.0,), min_phase_iters=0)
+    tiny.train = dataclasses.replace(tiny.train, batch_rays=64, depth_seed_alpha=0.0, grow_at=(0.0,), min_phase_iters=0, prior=None)
     idx = capture.splits["train"][:2]
     sub = dataclasses.replace(capture, splits={"train": idx, "test": idx})
     state = initial_state(sub, tiny)
@@ -349,11 +375,13 @@ def fit(
     fit0 = time.perf_counter()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    from_prior = prior_start(capture, cfg) if cfg.train.prior and not resume_from else None
+    prior_seconds = time.perf_counter() - fit0
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg))
     compile_seconds = compile_kernels(capture, cfg)
     torch.manual_seed(cfg.train.seed)
-    state = restore_state(resume_from, cfg, capture) if resume_from else initial_state(capture, cfg)
+    state = restore_state(resume_from, cfg, capture) if resume_from else initial_state(capture, cfg, from_prior)
     t = cfg.train
     setup_seconds = time.perf_counter() - fit0 - compile_seconds
     start = time.perf_counter() - state.seconds
@@ -399,7 +427,7 @@ def fit(
     bar.close()
     writer.close()
     save_checkpoint(run_dir, state_dict(state, cfg))
-    if state.grown < len(t.grow_at):
+    if state.grown < len(t.grow_at) and state.it > 0:
         state.notes.append(f"the budget ended after {state.grown} of {len(t.grow_at)} growths ({state.it} iterations): "
                            "a larger budget would fit better")
     if observer is not None:
@@ -419,6 +447,8 @@ def fit(
         "growths": state.grown,
         "setup_seconds": round(setup_seconds, 2),
         "compile_seconds": round(compile_seconds, 2),
+        "prior": t.prior,
+        "prior_seconds": round(prior_seconds, 2) if from_prior is not None else None,
         "loop_seconds": round(state.seconds, 2),
         "wall_seconds": round(time.perf_counter() - wall0, 2),
         "health": health,
