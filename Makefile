@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench prior clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (voxfuse needs Python 3.11)"; exit 1; }
@@ -39,6 +39,18 @@ bench: $(STAMP)
 	$(PY) benchmarks/tracking.py --out bench_output/tracking
 	$(PY) benchmarks/stream.py --out bench_output
 	$(PY) benchmarks/viewer.py --out bench_output
+
+# Retrain the shipped prior (models/prior_default.pt): build the procedural training objects and the
+# real test objects when missing, then an hour of 2-process DDP training (see models/README.md).
+PRIOR_DATA := bench_output/prior_data
+SIM_OPTS := --trajectory sphere --views 24 --size 128 --depth-noise kinect --workers 1
+prior: $(STAMP)
+	test -f $(PRIOR_DATA)/procedural/manifest.json || $(VENV)/bin/voxfuse dataset build \
+		--procedural chair=300,table=300,sofa=300 --out $(PRIOR_DATA)/procedural $(SIM_OPTS)
+	test -f $(PRIOR_DATA)/real/manifest.json || $(VENV)/bin/voxfuse dataset build \
+		--meshes ../shared/data/shapenet_chairs ../shared/data/furniture_meshes --test-fraction 1.0 \
+		--out $(PRIOR_DATA)/real $(SIM_OPTS)
+	$(PY) benchmarks/prior.py --stages train,export --minutes 60
 
 clean:
 	rm -rf $(VENV) demo_output bench_output
