@@ -268,7 +268,8 @@ def main() -> None:
         result["feedforward"] = {"prior": {"per_category": ev["per_category"], "overall": ev["overall"]},
                                  "tsdf": tsdf_scores(real, 3)}
     if "views" in stages:
-        result["views"] = {str(k): evaluate(main_prior, real, work / f"main_{k}v.json", k, ["--no-geometry"] if k == 8 else [])["overall"]
+        result["views"] = {str(k): (result["feedforward"]["prior"]["overall"] if k == 3 and "feedforward" in result else
+                                    evaluate(main_prior, real, work / f"main_{k}v.json", k, ["--no-geometry"] if k == 8 else [])["overall"])
                            for k in (1, 3, 8)}
     if "single" in stages:
         ev = evaluate(main_prior, real, work / "main_1v_rgb.json", 1, ["--rgb-only"])
