@@ -2,10 +2,13 @@
 
 Per chair and view count: `voxfuse simulate` (128x128, Kinect depth noise, handheld trajectory,
 object masks), then on the same training frames (every 8th frame held out) `voxfuse tsdf`
-(voxel = 1/250 of the bounding-box diagonal, weight threshold 1) and `voxfuse train --max-seconds S`,
-both scored by `voxfuse eval-geometry` against the capture's ground truth (F-score at 1 % of the
-diagonal, Chamfer-L1, IoU 32^3 / 128^3). Goal: voxfuse >= TSDF with 30 views and >= TSDF + 0.05
-F-score with 8 views, within 120 s of fitting.
+(voxel = 1/250 of the bounding-box diagonal, weight threshold 1) and `voxfuse train --max-seconds S
+--masks off` (the main row: a depth camera gives no silhouettes), both scored by `voxfuse
+eval-geometry` against the capture's ground truth (F-score at 1 % of the diagonal, Chamfer-L1, IoU
+32^3 / 128^3). For the view counts in --masked-views a second, labelled row gives both methods the
+simulator's object masks (`voxfuse train --masks on`, `voxfuse tsdf --masks`: depth outside the mask
+removed). Goal (issue 8): without masks, voxfuse >= TSDF with 30 views and >= TSDF + 0.05 F-score
+with 8 views, within 120 s of fitting.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("bench_output"))
     p.add_argument("--seconds", type=float, default=60.0, help="voxfuse fitting budget per object")
     p.add_argument("--views", type=int, nargs="+", default=[30, 8])
+    p.add_argument("--masked-views", type=int, nargs="*", default=[8], help="view counts that also get the row with masks")
     args = p.parse_args()
     root = require(SHARED_DATA / "shapenet_chairs")
     work = args.out / "chairs"
@@ -40,28 +44,35 @@ def main() -> None:
             cap = case / "capture"
             run_measured(["simulate", str(obj), "--out", str(cap), "--views", str(views), "--size", "128",
                           "--trajectory", "handheld", "--depth-noise", "kinect", "--seed", "0"])
-            t0 = time.perf_counter()
-            run_measured(["tsdf", str(cap), "--out", str(case / "tsdf.ply"), "--voxel-size", str(1 / 250)])
-            tsdf_s = time.perf_counter() - t0
-            run_measured(["eval-geometry", str(case / "tsdf.ply"), "--gt", str(cap), "--json", str(case / "tsdf.json")])
-            train = run_measured(["train", str(cap), "--out", str(case / "run"), "--max-seconds", str(args.seconds), "--quiet"])
-            run_measured(["eval-geometry", str(case / "run"), "--gt", str(cap), "--json", str(case / "voxfuse.json")])
-            t = json.loads((case / "tsdf.json").read_text())
-            v = json.loads((case / "voxfuse.json").read_text())
-            row = {"model": model, "views": views, "tsdf_seconds": round(tsdf_s, 2),
-                   "voxfuse_seconds": args.seconds, "voxfuse_peak_rss_mb": train["peak_rss_mb"]}
-            row.update({f"tsdf_{k}": round(t[k], 5) for k in KEYS})
-            row.update({f"voxfuse_{k}": round(v[k], 5) for k in KEYS})
+            row = {"model": model, "views": views, "voxfuse_seconds": args.seconds}
+            for masked in (False, True) if views in args.masked_views else (False,):
+                tag = "_masked" if masked else ""
+                t0 = time.perf_counter()
+                run_measured(["tsdf", str(cap), "--out", str(case / f"tsdf{tag}.ply"), "--voxel-size", str(1 / 250),
+                              *(["--masks"] if masked else [])])
+                row[f"tsdf{tag}_seconds"] = round(time.perf_counter() - t0, 2)
+                run_measured(["eval-geometry", str(case / f"tsdf{tag}.ply"), "--gt", str(cap), "--json", str(case / f"tsdf{tag}.json")])
+                run = case / f"run{tag}"
+                train = run_measured(["train", str(cap), "--out", str(run), "--max-seconds", str(args.seconds), "--quiet",
+                                      "--masks", "on" if masked else "off"])
+                run_measured(["eval-geometry", str(run), "--gt", str(cap), "--json", str(case / f"voxfuse{tag}.json")])
+                t = json.loads((case / f"tsdf{tag}.json").read_text())
+                v = json.loads((case / f"voxfuse{tag}.json").read_text())
+                row[f"voxfuse{tag}_peak_rss_mb"] = train["peak_rss_mb"]
+                row.update({f"tsdf{tag}_{k}": round(t[k], 5) for k in KEYS})
+                row.update({f"voxfuse{tag}_{k}": round(v[k], 5) for k in KEYS})
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {}
     for views in args.views:
         sel = [r for r in rows if r["views"] == views]
+        methods = ("tsdf", "voxfuse", "tsdf_masked", "voxfuse_masked") if views in args.masked_views else ("tsdf", "voxfuse")
         summary[f"{views}_views"] = {f"{m}_{k}": round(float(np.mean([r[f"{m}_{k}"] for r in sel])), 5)
-                                     for m in ("tsdf", "voxfuse") for k in KEYS}
+                                     for m in methods for k in KEYS}
     print(json.dumps(summary, indent=2))
     write_json(args.out / "chairs.json", {"benchmark": "shapenet_chairs_geometry", "machine": machine(),
-                                          "fit_seconds": args.seconds, "rows": rows, "mean": summary})
+                                          "fit_seconds": args.seconds, "main_row": "no masks for either method",
+                                          "rows": rows, "mean": summary})
 
 
 if __name__ == "__main__":
