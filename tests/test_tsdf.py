@@ -4,12 +4,14 @@ covers what the cameras saw."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from voxfuse.baselines.tsdf import tsdf_fuse
+from voxfuse.baselines.tsdf import depth_inside_masks, tsdf_fuse
 from voxfuse.camera import look_at_pose, world_rays
 from voxfuse.errors import VoxfuseError
 from voxfuse.types import Capture
@@ -105,3 +107,26 @@ def test_a_frame_without_depth_is_skipped():
     capture.depths[3] = 0.0
     mesh = tsdf_fuse(capture, np.arange(8), VOXEL)
     assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - 0.5).max() < VOXEL
+
+
+def test_masks_leave_only_the_object():
+    # A sphere in front of a wall; the mask marks the sphere. With the mask applied no fused vertex
+    # lies on the wall, without it the wall is there.
+    centre, radius, wall_z = np.zeros(3), 0.5, -1.5
+    sphere = sphere_t(centre, radius)
+
+    def scene_t(o, d):
+        t_wall = np.where(d[:, 2] < 0, (wall_z - o[:, 2]) / np.minimum(d[:, 2], -1e-9), np.inf)
+        return np.minimum(sphere(o, d), t_wall)
+
+    poses = look_at_pose(np.array([[0.8 * np.sin(a), 0.2, 2.0 * np.cos(a) + 0.5] for a in np.linspace(-0.4, 0.4, 5)]),
+                         np.zeros(3), np.array([0.0, 1.0, 0.0]))
+    capture = exact_capture(poses, scene_t)
+    masks = np.stack([np.isfinite(sphere(*world_rays(INTRINSICS, p, SIZE, SIZE)[:2])).reshape(SIZE, SIZE) for p in poses])
+    capture = dataclasses.replace(capture, masks=masks)
+    on_wall = lambda mesh: np.abs(mesh.vertices[:, 2] - wall_z) < 2 * VOXEL  # noqa: E731
+    assert on_wall(tsdf_fuse(capture, np.arange(5), VOXEL)).sum() > 100
+    masked = tsdf_fuse(depth_inside_masks(capture), np.arange(5), VOXEL)
+    assert len(masked.vertices) > 100 and not on_wall(masked).any()
+    with pytest.raises(VoxfuseError, match="no object masks"):
+        depth_inside_masks(dataclasses.replace(capture, masks=None))

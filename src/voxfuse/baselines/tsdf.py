@@ -4,11 +4,23 @@ comparison with the neural field on the same frames."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import trimesh
 
 from ..errors import VoxfuseError
 from ..types import Capture
+
+
+def depth_inside_masks(capture: Capture) -> Capture:
+    """The capture with depth set invalid (0) outside its object masks: what TSDF fusion gets when it
+    is compared with a fit that uses the masks."""
+    if capture.masks is None:
+        raise VoxfuseError(f"{capture.source}: --masks, but the capture has no object masks (nerfstudio mask_path)")
+    if capture.depths is None:
+        raise VoxfuseError(f"{capture.source}: the capture has no depth; TSDF fusion needs depth maps")
+    return dataclasses.replace(capture, depths=np.where(capture.masks, capture.depths, 0).astype(capture.depths.dtype))
 
 
 def tsdf_fuse(capture: Capture, indices, voxel_size: float, trunc_voxels: float = 4.0, weight_threshold: float = 1.0,
