@@ -26,6 +26,9 @@ def add_sim_options(p) -> None:
     p.add_argument("--lighting", choices=["fixed", "varying"], default=d.lighting)
     p.add_argument("--occluders", type=int, default=d.occluders, metavar="K", help="random boxes between camera and object")
     p.add_argument("--distractor", action="store_true", help="add a sphere moving around the object")
+    p.add_argument("--clean-test", action="store_true",
+                   help="render the test frames (every 8th) without occluders or distractor and with fixed lighting, "
+                   "so test PSNR measures the static scene; the training frames keep the variants")
     p.add_argument("--background", type=float, nargs=3, default=d.background, metavar=("R", "G", "B"))
     p.add_argument("--fast-rotation", type=float, default=d.fast_rotation_deg_s, metavar="DEG_PER_S",
                    help="add fast camera swings (pan and tilt, on and off every 4 s) whose pan rate peaks at this "
@@ -43,7 +46,7 @@ def sim_config(args) -> SimConfig:
         distance=args.distance, fps=args.fps, imu_rate=args.imu_rate, depth_noise=args.depth_noise,
         imu_noise=args.imu_noise, lighting=args.lighting, occluders=args.occluders, distractor=args.distractor,
         background=tuple(args.background), fast_rotation_deg_s=args.fast_rotation, depth_dropout=args.depth_dropout,
-        seed=args.seed,
+        clean_test=args.clean_test, seed=args.seed,
     )
 
 

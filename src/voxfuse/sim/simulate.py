@@ -8,11 +8,15 @@ The fast variant (issue 7) adds fast camera swings (``fast_rotation_deg_s``; the
 derivative of the same path) and depth dropouts (``depth_dropout``: that fraction of the frames keeps
 depth in one small patch only); ``sim_settings.json`` lists the dropped frames and the measured
 rotation rates.
+
+With ``clean_test`` the test frames (:func:`holdout_splits`) are those of the clean capture of the
+same seed (no occluders, no distractor, fixed lighting; :func:`with_clean_test_frames`), so PSNR on
+them measures the static scene while the training frames keep the variants.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import trimesh
@@ -64,6 +68,7 @@ class SimConfig:
     seed: int = 0
     fast_rotation_deg_s: float = 0.0  # > 0: fast camera swings (Trajectory.swing); orbit and handheld only
     depth_dropout: float = 0.0  # fraction of frames whose depth is mostly invalid (drop_depth); never frame 0
+    clean_test: bool = False  # test frames from the clean capture (with_clean_test_frames)
 
 
 @dataclass
@@ -226,5 +231,29 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
         rate = np.degrees(np.linalg.norm(truth[0], axis=1))
         extras.update(rotation_rate_max_deg_s=round(float(rate.max()), 2),
                       rotation_time_above_90_deg_s=round(float(np.mean(rate > 90.0)), 4))
-    return SimOutput(capture.validate(), np.stack(masks), np.stack(normals).astype(np.float32), imu_pose, truth, cfg,
-                     extras, body if traj is not None else None)
+    out = SimOutput(capture.validate(), np.stack(masks), np.stack(normals).astype(np.float32), imu_pose, truth, cfg,
+                    extras, body if traj is not None else None)
+    return with_clean_test_frames(out, mesh) if cfg.clean_test else out
+
+
+def clean_config(cfg: SimConfig) -> SimConfig:
+    """``cfg`` without the variants that are no part of the static scene: no occluders, no
+    distractor, fixed lighting (and no ``clean_test``)."""
+    return replace(cfg, occluders=0, distractor=False, lighting="fixed", clean_test=False)
+
+
+def with_clean_test_frames(out: SimOutput, mesh: ColoredMesh) -> SimOutput:
+    """``out`` with its test frames (RGB, depth, masks, normals) replaced by those of the clean
+    simulation of the same seed (:func:`clean_config`; the poses do not depend on the variants); the
+    training frames and the IMU keep the variants. The clean capture is simulated in full, so that
+    its depth noise is the clean capture's own: this doubles the rendering time of a variant."""
+    cfg = replace(out.config, clean_test=False)
+    test = out.capture.splits["test"]
+    out.extras["clean_test_frames"] = test.tolist()
+    if clean_config(cfg) == cfg:
+        return out  # no variant: the frames are already clean
+    clean = simulate(mesh, clean_config(cfg))
+    for mine, theirs in ((out.capture.images, clean.capture.images), (out.capture.depths, clean.capture.depths),
+                         (out.masks, clean.masks), (out.normals, clean.normals)):
+        mine[test] = theirs[test]
+    return out
