@@ -122,4 +122,4 @@ def test_bad_fast_variant_settings_are_clear_errors(toy_mesh_path, tmp_path, cap
     with pytest.raises(VoxfuseError, match=r"fraction in \[0, 1\)"):
         simulate(mesh, SimConfig(views=3, width=8, height=8, depth_dropout=1.5))
     assert main(["simulate", str(toy_mesh_path), "--out", str(tmp_path / "x"), "--fast-rotation", "-5"]) == 2
-    assert "fast rotation must be >= 0" in capsys.readouterr().err
+    assert "argument --fast-rotation: expected a number from 0 to 3600, got '-5'" in capsys.readouterr().err

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..sim.dataset import build_dataset, parse_procedural
+from . import options
 from .simulate import add_sim_options, sim_config
 
 
@@ -26,11 +27,11 @@ def add_parser(sub, name: str) -> None:
     b.add_argument("--procedural", metavar="chair=N,table=N,sofa=N",
                    help="procedural furniture objects per category")
     b.add_argument("--out", type=Path, required=True)
-    b.add_argument("--test-fraction", type=float, default=0.2, help="fraction of objects in the test split (by object)")
+    b.add_argument("--test-fraction", type=options.fraction(), default=0.2, help="fraction of objects in the test split (by object)")
     b.add_argument("--yaw", choices=["canonical", "random"], default="canonical",
                    help="procedural objects: ShapeNet's pose (back at +z, front at -z) or turned about +y by a "
                    "seeded random angle per object")
-    b.add_argument("--workers", type=int, default=1, metavar="K", help="objects built in K processes at once")
+    b.add_argument("--workers", type=options.threads(), default=1, metavar="K", help="objects built in K processes at once")
     add_sim_options(b)
     b.add_argument("--up", choices=["auto", "y", "z"], default="auto",
                    help="the meshes' up axis; auto: z for OFF files (ModelNet), y otherwise")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..evaluation.evaluate import evaluate_run
 from ..sim.procedural import render_capture, write_nerfstudio
+from . import options
 from . import render as render_cmd
 from . import train as train_cmd
 
@@ -21,10 +22,10 @@ def add_parser(sub, name: str) -> None:
         "render an orbit. Everything goes under --out.",
     )
     p.add_argument("--out", type=Path, default=Path("demo_output"), metavar="DIR")
-    p.add_argument("--max-seconds", type=float, default=60.0, metavar="S", help="training budget (default 60 s)")
-    p.add_argument("--iters", type=int, metavar="N", help="train for N iterations instead of a time budget")
-    p.add_argument("--views", type=int, default=48)
-    p.add_argument("--size", type=int, default=64, help="image width and height in pixels")
+    p.add_argument("--max-seconds", type=options.positive(), default=60.0, metavar="S", help="training budget (default 60 s)")
+    p.add_argument("--iters", type=options.count(), metavar="N", help="train for N iterations instead of a time budget")
+    p.add_argument("--views", type=options.count(1, 500), default=48, help="number of generated views")
+    p.add_argument("--size", type=options.count(8, 512), default=64, help="image width and height in pixels")
     p.set_defaults(run=run)
 
 

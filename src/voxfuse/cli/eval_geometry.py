@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from ..evaluation.geometry import evaluate_geometry
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -21,9 +22,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("pred", type=Path, metavar="PRED")
     p.add_argument("--gt", type=Path, required=True, metavar="GT")
     p.add_argument("--json", type=Path, metavar="OUT", help="where to write the metrics (default: PRED/geometry.json for runs)")
-    p.add_argument("--threshold", type=float, help="F-score distance threshold in GT units")
-    p.add_argument("--resolution", type=int, default=256, help="marching-cubes resolution for runs")
-    p.add_argument("--level", type=float, help="surface level for runs (voxel opacity)")
+    p.add_argument("--threshold", type=options.positive(), help="F-score distance threshold in GT units")
+    p.add_argument("--resolution", type=options.grid_resolution(), default=256, help="marching-cubes resolution for runs")
+    p.add_argument("--level", type=options.opacity(), help="surface level for runs (voxel opacity)")
     p.set_defaults(run=run)
 
 

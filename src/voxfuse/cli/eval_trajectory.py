@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from ..evaluation.trajectory import ALIGNMENTS, evaluate_trajectory_files
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -27,9 +28,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--json", type=Path, metavar="OUT", help="write every figure to this JSON file")
     p.add_argument("--align", choices=list(ALIGNMENTS), default="se3",
                    help="alignment of EST onto GT before scoring (default se3)")
-    p.add_argument("--max-diff", type=float, default=0.02, metavar="S",
+    p.add_argument("--max-diff", type=options.nonnegative(), default=0.02, metavar="S",
                    help="largest time difference of an associated pair (default 0.02 s)")
-    p.add_argument("--fps", type=float, metavar="F",
+    p.add_argument("--fps", type=options.positive(options.MAX_FPS), metavar="F",
                    help="frame rate for inputs without timestamps (7-Scenes folders, transforms.json without "
                    "'timestamp'): frame k is at k / F s")
     p.set_defaults(run=run)

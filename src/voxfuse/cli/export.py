@@ -9,6 +9,7 @@ import numpy as np
 from ..errors import VoxfuseError
 from ..export.geometry import DEFAULT_LEVEL, extract_mesh, occupancy_on_grid, rendered_points
 from ..runs import capture_of_run, load_run
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -20,11 +21,12 @@ def add_parser(sub, name: str) -> None:
     )
     p.add_argument("run_dir", type=Path, metavar="RUN")
     p.add_argument("--mesh", type=Path, metavar="OUT.ply", help="marching-cubes mesh with vertex colours")
-    p.add_argument("--resolution", type=int, default=256, help="marching-cubes samples along the longest side")
-    p.add_argument("--level", type=float, help=f"surface level as voxel opacity (default {DEFAULT_LEVEL})")
+    p.add_argument("--resolution", type=options.grid_resolution(), default=256, help="marching-cubes samples along the longest side")
+    p.add_argument("--level", type=options.opacity(), help=f"surface level as voxel opacity (default {DEFAULT_LEVEL})")
     p.add_argument("--points", type=Path, metavar="OUT.ply", help="coloured points from depth rendered at the train cameras")
     p.add_argument("--voxels", type=Path, metavar="OUT.npz", help="occupancy grid (binvox convention: occupancy, lo, scale)")
-    p.add_argument("--voxel-resolution", type=int, default=128)
+    p.add_argument("--voxel-resolution", type=options.grid_resolution(), default=128,
+                   help="occupancy grid samples along the longest side")
     p.set_defaults(run=run)
 
 

@@ -1,4 +1,5 @@
-"""``voxfuse`` entry point. User errors print one line (``error: ...``) and exit 2, no traceback."""
+"""``voxfuse`` entry point. User errors, bad arguments included, print one line (``error: ...``) and
+exit 2, no traceback."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from . import eval_trajectory, simulate_imu
 from . import prior
 from . import stream
 from . import track
+from .options import Parser, show_ranges
 
 COMMANDS = {
     "train": train, "eval": evaluate, "render": render, "demo": demo, "simulate": simulate, "dataset": dataset,
@@ -23,19 +25,20 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="voxfuse",
         description="Fit neural voxel fields to RGB(-D) captures on a CPU, evaluate and render them.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, module in COMMANDS.items():
         module.add_parser(sub, name)
+    show_ranges(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         return int(args.run(args) or 0)
     except VoxfuseError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -7,8 +7,11 @@ import json
 from pathlib import Path
 
 from ..prior.config import PriorConfig, PriorTrainConfig
+from . import options
 
 DEFAULTS_P, DEFAULTS_T = PriorConfig(), PriorTrainConfig()
+#: Input views per object (each is encoded by the EfficientNet at once).
+MAX_VIEWS = 64
 
 
 def add_parser(sub, name: str) -> None:
@@ -27,26 +30,26 @@ def add_parser(sub, name: str) -> None:
     )
     t.add_argument("--dataset", type=Path, required=True, metavar="DIR", help="dataset folder with manifest.json")
     t.add_argument("--out", type=Path, required=True, metavar="PRIOR", help="training folder to create (or resume)")
-    t.add_argument("--max-steps", type=int, default=DEFAULTS_T.max_steps, metavar="N", help="stop after N steps (default %(default)s)")
-    t.add_argument("--max-minutes", type=float, metavar="M", help="stop after M minutes of training (total, across resumes)")
-    t.add_argument("--views", type=int, default=DEFAULTS_T.views, metavar="K", help="input views per example: 1..K, drawn at random (default %(default)s)")
-    t.add_argument("--batch", type=int, default=DEFAULTS_T.batch, metavar="B", help="objects per step over all processes (default %(default)s)")
-    t.add_argument("--rays", type=int, default=DEFAULTS_T.rays, help="target rays per object and step (default %(default)s)")
-    t.add_argument("--grid", type=int, metavar="N", help=f"vertices per side of the predicted cube (default {DEFAULTS_P.grid})")
+    t.add_argument("--max-steps", type=options.count(), default=DEFAULTS_T.max_steps, metavar="N", help="stop after N steps (default %(default)s)")
+    t.add_argument("--max-minutes", type=options.positive(), metavar="M", help="stop after M minutes of training (total, across resumes)")
+    t.add_argument("--views", type=options.count(1, MAX_VIEWS), default=DEFAULTS_T.views, metavar="K", help="input views per example: 1..K, drawn at random (default %(default)s)")
+    t.add_argument("--batch", type=options.count(1, 1024), default=DEFAULTS_T.batch, metavar="B", help="objects per step over all processes (default %(default)s)")
+    t.add_argument("--rays", type=options.batch_rays(), default=DEFAULTS_T.rays, help="target rays per object and step (default %(default)s)")
+    t.add_argument("--grid", type=options.count(8, 128), metavar="N", help=f"vertices per side of the predicted cube (default {DEFAULTS_P.grid})")
     t.add_argument("--frozen", action="store_true", help="freeze the EfficientNet (default: fine-tune it)")
     t.add_argument("--no-pretrained", action="store_true", help="random-init encoder instead of the ImageNet weights (ablation)")
-    t.add_argument("--rgb-only-prob", type=float, default=DEFAULTS_T.rgb_only_prob, metavar="P",
+    t.add_argument("--rgb-only-prob", type=options.fraction(), default=DEFAULTS_T.rgb_only_prob, metavar="P",
                    help="share of examples given without depth (default %(default)s)")
-    t.add_argument("--mask-weight", type=float, default=DEFAULTS_T.mask_weight, help="mask loss weight, 0 = off (default %(default)s)")
-    t.add_argument("--depth-weight", type=float, default=DEFAULTS_T.depth_weight, help="depth loss weight, 0 = off (default %(default)s)")
-    t.add_argument("--lr", type=float, default=DEFAULTS_T.lr, help="learning rate (default %(default)s; encoder: --lr-encoder)")
-    t.add_argument("--lr-encoder", type=float, default=DEFAULTS_T.lr_encoder, help="encoder learning rate when fine-tuned (default %(default)s)")
+    t.add_argument("--mask-weight", type=options.nonnegative(), default=DEFAULTS_T.mask_weight, help="mask loss weight, 0 = off (default %(default)s)")
+    t.add_argument("--depth-weight", type=options.nonnegative(), default=DEFAULTS_T.depth_weight, help="depth loss weight, 0 = off (default %(default)s)")
+    t.add_argument("--lr", type=options.positive(1.0), default=DEFAULTS_T.lr, help="learning rate (default %(default)s; encoder: --lr-encoder)")
+    t.add_argument("--lr-encoder", type=options.nonnegative(1.0), default=DEFAULTS_T.lr_encoder, help="encoder learning rate when fine-tuned (default %(default)s)")
     t.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    t.add_argument("--threads", type=int, metavar="N",
+    t.add_argument("--threads", type=options.threads(), metavar="N",
                    help="CPU threads per process (default: torch's, all cores; torchrun sets 1). On a shared machine "
                    "1 thread per process was 3-4x faster than 2 (threads wait for each other when the CPU is busy)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--checkpoint-every", type=float, default=DEFAULTS_T.checkpoint_every_s, metavar="S", help="seconds between checkpoints")
+    t.add_argument("--seed", type=options.seed(), default=0, help="random seed")
+    t.add_argument("--checkpoint-every", type=options.nonnegative(), default=DEFAULTS_T.checkpoint_every_s, metavar="S", help="seconds between checkpoints")
     t.add_argument("--resume", action="store_true", help="continue the training in --out from its checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(run=run_train)
@@ -61,9 +64,9 @@ def add_parser(sub, name: str) -> None:
     )
     e.add_argument("prior", help="prior file, training folder, or 'default' (models/prior_default.pt)")
     e.add_argument("--dataset", type=Path, required=True, metavar="DIR")
-    e.add_argument("--views", type=int, nargs="+", default=[3], metavar="K", help="input views per object (several: one run each)")
+    e.add_argument("--views", type=options.count(1, MAX_VIEWS), nargs="+", default=[3], metavar="K", help="input views per object (several: one run each)")
     e.add_argument("--split", choices=["test", "train", "all"], default="test", help="which objects of the manifest (default test)")
-    e.add_argument("--targets", type=int, default=8, help="target views scored per object (default %(default)s)")
+    e.add_argument("--targets", type=options.count(1, 1000), default=8, help="target views scored per object (default %(default)s)")
     e.add_argument("--rgb-only", action="store_true", help="give the prior RGB views without depth")
     e.add_argument("--no-geometry", action="store_true", help="skip the mesh, F-score and IoU")
     e.add_argument("--device", choices=["cpu", "cuda"], default="cpu")

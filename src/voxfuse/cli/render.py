@@ -8,6 +8,7 @@ import numpy as np
 
 from ..export.renders import orbit_poses, render_views
 from ..runs import capture_of_run, load_run
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -20,7 +21,7 @@ def add_parser(sub, name: str) -> None:
     )
     p.add_argument("run_dir", type=Path, metavar="RUN")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    p.add_argument("--orbit", type=int, metavar="N", help="render N views on an orbit instead of the test cameras")
+    p.add_argument("--orbit", type=options.count(1, 10_000), metavar="N", help="render N views on an orbit instead of the test cameras")
     p.set_defaults(run=run)
 
 

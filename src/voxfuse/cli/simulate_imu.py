@@ -8,6 +8,7 @@ from pathlib import Path
 from ..io import FORMATS
 from ..sensors.imu_noise import IMU_PRESETS
 from ..sim.capture_imu import SUPPORTED_FORMATS, simulate_capture_imu
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -24,16 +25,16 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("capture", type=Path, metavar="CAPTURE", help="capture folder (or transforms.json)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write")
     p.add_argument("--format", choices=sorted(FORMATS), help="force a format instead of detecting it")
-    p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="IMU rate (default 200 Hz)")
+    p.add_argument("--rate", type=options.positive(options.MAX_IMU_RATE), default=200.0, metavar="HZ", help="IMU rate (default 200 Hz)")
     p.add_argument("--noise", choices=sorted(IMU_PRESETS), default="euroc",
                    help="euroc: ADIS16448 white noise and bias random walks (default); none: exact readings")
-    p.add_argument("--fps", type=float, metavar="F",
+    p.add_argument("--fps", type=options.positive(options.MAX_FPS), metavar="F",
                    help="frame rate for captures without timestamps: frame k is at k / F s (7-Scenes redkitchen "
                    "copy: 15, every 2nd frame of 30 Hz); ignored when the capture has timestamps")
-    p.add_argument("--gravity", type=float, nargs=3, metavar=("GX", "GY", "GZ"),
+    p.add_argument("--gravity", type=options.finite(), nargs=3, metavar=("GX", "GY", "GZ"),
                    help="direction of gravity (down) in the capture's world frame (default: the capture's own, a "
                    "7-Scenes gravity-direction.txt, else the mean camera +y axis)")
-    p.add_argument("--seed", type=int, default=0, metavar="K", help="seed of the IMU noise")
+    p.add_argument("--seed", type=options.seed(), default=0, metavar="K", help="seed of the IMU noise")
     p.set_defaults(run=run)
 
 

@@ -14,10 +14,11 @@ from ..errors import VoxfuseError
 from ..io import FORMATS
 from ..online.keyframes import KeyframeConfig
 from ..online.mapper import MapperConfig
-from ..online.sources import CaptureReplay, parse_rate
+from ..online.sources import CaptureReplay
 from ..online.stream import GivenPoses, StreamConfig, run_stream
 from ..training.config import PRESETS, preset
 from ..viewer.network import LOCAL_HOST
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -38,39 +39,40 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("capture", type=Path, help="capture folder (or transforms.json)")
     p.add_argument("--out", type=Path, required=True, metavar="RUN", help="run folder to create")
     p.add_argument("--format", choices=sorted(FORMATS), help="force a format instead of detecting it")
-    p.add_argument("--downscale", type=int, default=1, metavar="N", help="resize images, depth and intrinsics by 1/N")
-    p.add_argument("--rate", default="1", metavar="R",
+    p.add_argument("--downscale", type=options.count(), default=1, metavar="N", help="resize images, depth and intrinsics by 1/N")
+    p.add_argument("--rate", type=options.Number(float, 0.0, lo_open=True, word="max"), default="1", metavar="R",
                    help="replay speed: 1 = real time (default; needs timestamps or --fps), 2 = twice as fast, "
                    "max = each frame as soon as the previous one is tracked")
-    p.add_argument("--fps", type=float, metavar="HZ",
+    p.add_argument("--fps", type=options.positive(options.MAX_FPS), metavar="HZ",
                    help="frame rate of a capture without timestamps: frame k is at k / HZ s (the shared 7-Scenes "
                    "copy holds every second frame of a 30 Hz recording: --fps 15)")
     p.add_argument("--poses", choices=["gt", "track"], default="gt",
                    help="gt: use the capture's own poses (default); track: estimate each frame's pose as it arrives")
     p.add_argument("--no-imu", action="store_true", help="do not replay the capture's IMU samples")
-    p.add_argument("--max-frames", type=int, metavar="N", help="stream only the first N frames")
-    p.add_argument("--finish-seconds", type=float, default=s.finish_seconds, metavar="S",
+    p.add_argument("--max-frames", type=options.count(), metavar="N", help="stream only the first N frames")
+    p.add_argument("--finish-seconds", type=options.nonnegative(), default=s.finish_seconds, metavar="S",
                    help=f"refine the map over all keyframes for S seconds after the last frame (default {s.finish_seconds:g}; 0 = off)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="named field/fit configuration")
-    p.add_argument("--bbox", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
-                   help="a fixed scene box (default: from the first keyframe's depth, growing as new space is seen)")
-    p.add_argument("--batch-rays", type=int, metavar="N", help="rays per mapping iteration")
-    p.add_argument("--keyframe-translation", type=float, default=k.translation, metavar="D",
+    p.add_argument("--bbox", type=options.finite(), nargs=6, action=options.Box, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                   help="a fixed scene box, each MIN below its MAX (default: from the first keyframe's depth, growing as "
+                   "new space is seen)")
+    p.add_argument("--batch-rays", type=options.batch_rays(), metavar="N", help="rays per mapping iteration")
+    p.add_argument("--keyframe-translation", type=options.nonnegative(), default=k.translation, metavar="D",
                    help=f"a frame this far (scene units) from the last keyframe becomes one (default {k.translation:g})")
-    p.add_argument("--keyframe-rotation", type=float, default=k.rotation_deg, metavar="DEG",
+    p.add_argument("--keyframe-rotation", type=options.nonnegative(180.0), default=k.rotation_deg, metavar="DEG",
                    help=f"... or turned this much (default {k.rotation_deg:g} deg)")
-    p.add_argument("--keyframe-overlap", type=float, default=k.min_overlap, metavar="F",
+    p.add_argument("--keyframe-overlap", type=options.fraction(), default=k.min_overlap, metavar="F",
                    help=f"... or sharing less than this fraction of its view with it (default {k.min_overlap:g})")
-    p.add_argument("--window", type=int, default=m.window, metavar="K", help=f"newest keyframes in every mapping round (default {m.window})")
-    p.add_argument("--replay", type=int, default=m.replay, metavar="K",
+    p.add_argument("--window", type=options.count(1, 1000), default=m.window, metavar="K", help=f"newest keyframes in every mapping round (default {m.window})")
+    p.add_argument("--replay", type=options.count(0, 1000), default=m.replay, metavar="K",
                    help=f"older keyframes revisited in every mapping round (default {m.replay})")
-    p.add_argument("--threads", type=int, metavar="N", help="threads for mapping's torch and numba kernels (default: as set)")
-    p.add_argument("--mapping-nice", type=int, default=10, metavar="N",
+    p.add_argument("--threads", type=options.threads(), metavar="N", help="threads for mapping's torch and numba kernels (default: as set)")
+    p.add_argument("--mapping-nice", type=options.count(0, 19), default=10, metavar="N",
                    help="run mapping N steps nicer than tracking, so that on a busy CPU tracking keeps up and mapping "
                    "gets what is left (default 10; 0 = same priority)")
-    p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed")
+    p.add_argument("--seed", type=options.seed(), default=0, metavar="K", help="random seed")
     p.add_argument("--view", action="store_true", help="serve a live web viewer of the map while it is built")
-    p.add_argument("--port", type=int, default=8080, metavar="P", help="viewer port (default 8080; 0 = any free port)")
+    p.add_argument("--port", type=options.port(), default=8080, metavar="P", help="viewer port (default 8080; 0 = any free port)")
     p.add_argument("--host", metavar="H", help=f"viewer address (default {LOCAL_HOST}; another address serves other machines)")
     p.add_argument("--quiet", action="store_true", help="no status lines")
     p.set_defaults(run=run)
@@ -103,12 +105,7 @@ def _viewer_factory(args):
 def run(args) -> int:
     if (args.out / "checkpoint.pt").exists():
         raise VoxfuseError(f"{args.out}: already holds a run; choose another --out")
-    if args.finish_seconds < 0:
-        raise VoxfuseError(f"--finish-seconds {args.finish_seconds:g}: expected 0 or more seconds")
-    if args.view and not 0 <= args.port <= 65535:
-        raise VoxfuseError(f"--port {args.port}: not a TCP port (0-65535)")
-    rate = parse_rate(args.rate)
-    source = CaptureReplay(args.capture, args.format, args.downscale, rate, args.fps, use_imu=not args.no_imu,
+    source = CaptureReplay(args.capture, args.format, args.downscale, args.rate, args.fps, use_imu=not args.no_imu,
                            max_frames=args.max_frames)
     cfg = preset(args.preset)
     train = {"seed": args.seed}
@@ -119,7 +116,8 @@ def run(args) -> int:
     tracker = _tracker(args, source)
     ix = source.index
     print(f"stream: {source.description}, {source.n_frames} frames {ix.width}x{ix.height} at "
-          f"{1 / source.frame_interval:.1f} Hz ({source.time_source}), rate {args.rate}, "
+          f"{1 / source.frame_interval:.1f} Hz ({source.time_source}), "
+          f"rate {'max' if args.rate is None else f'{args.rate:g}'}, "
           f"IMU: {'yes' if source.imu is not None else 'no'}, poses: {tracker.description}", file=sys.stderr, flush=True)
     kcfg = KeyframeConfig(args.keyframe_translation, args.keyframe_rotation, args.keyframe_overlap)
     mcfg = dataclasses.replace(MapperConfig(), window=args.window, replay=args.replay)

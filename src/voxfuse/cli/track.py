@@ -35,6 +35,7 @@ from ..io.posed_transforms import source_files, write_posed_transforms
 from ..io.tum import write_tum_trajectory
 from ..poses.odometry import METHODS, OdometryConfig
 from ..poses.tracker import TrackerConfig, TrackResult, track
+from . import options
 
 #: The shared 7-Scenes copy keeps every second frame of a 30 Hz recording.
 SEVEN_SCENES_FPS = 15.0
@@ -55,9 +56,9 @@ def add_parser(sub, name: str) -> None:
     )
     p.add_argument("capture", type=Path)
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    p.add_argument("--downscale", type=int, default=1, metavar="N", help="track at 1/N of the image size")
+    p.add_argument("--downscale", type=options.count(), default=1, metavar="N", help="track at 1/N of the image size")
     p.add_argument("--no-imu", action="store_true", help="ignore the capture's IMU (depth and colour only)")
-    p.add_argument("--fps", type=float, default=None,
+    p.add_argument("--fps", type=options.positive(options.MAX_FPS), default=None,
                    help=f"frame rate for captures without timestamps (frame k at k / fps s); 7-Scenes: "
                    f"{SEVEN_SCENES_FPS:g} by default")
     p.add_argument("--format", choices=sorted(FORMATS))
@@ -65,9 +66,9 @@ def add_parser(sub, name: str) -> None:
                    help="odometry residual: point-to-plane (depth), hybrid (depth + colour), intensity")
     p.add_argument("--first-pose", choices=["capture", "identity"], default="capture",
                    help="capture: the capture's first pose; identity: the origin (levelled by the accelerometer)")
-    p.add_argument("--voxel-size", type=float, default=od.voxel_size, metavar="M",
+    p.add_argument("--voxel-size", type=options.positive(), default=od.voxel_size, metavar="M",
                    help="TSDF voxel of the model (m)")
-    p.add_argument("--depth-max", type=float, default=od.depth_max, metavar="M", help="ignore depth beyond this (m)")
+    p.add_argument("--depth-max", type=options.positive(), default=od.depth_max, metavar="M", help="ignore depth beyond this (m)")
     p.add_argument("--integrate-all", action="store_true",
                    help="fuse every tracked frame into the model, not only keyframes (slower, slightly more accurate)")
     p.add_argument("--imu-noise", default=d.imu_noise, help="IMU noise densities to assume (voxfuse.sensors presets)")

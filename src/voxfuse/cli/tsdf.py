@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..baselines.tsdf import tsdf_fuse
 from ..io import FORMATS, load_capture
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -18,10 +19,10 @@ def add_parser(sub, name: str) -> None:
     )
     p.add_argument("capture", type=Path)
     p.add_argument("--out", type=Path, required=True, metavar="MESH.ply")
-    p.add_argument("--voxel-size", type=float, default=0.01, metavar="V", help="voxel size in capture units (m)")
-    p.add_argument("--weight-threshold", type=float, default=1.0, help="frames that must see a surface voxel (default 1: surfaces seen once are kept)")
+    p.add_argument("--voxel-size", type=options.positive(), default=0.01, metavar="V", help="voxel size in capture units (m)")
+    p.add_argument("--weight-threshold", type=options.nonnegative(), default=1.0, help="frames that must see a surface voxel (default 1: surfaces seen once are kept)")
     p.add_argument("--format", choices=sorted(FORMATS))
-    p.add_argument("--downscale", type=int, default=1, metavar="N")
+    p.add_argument("--downscale", type=options.count(), default=1, metavar="N", help="resize images and depth by 1/N")
     p.set_defaults(run=run)
 
 

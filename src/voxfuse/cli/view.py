@@ -10,6 +10,7 @@ from pathlib import Path
 from ..errors import VoxfuseError
 from ..runs import capture_of_run, load_run
 from ..viewer.network import LOCAL_HOST
+from . import options
 
 
 def add_parser(sub, name: str) -> None:
@@ -22,16 +23,16 @@ def add_parser(sub, name: str) -> None:
         "machine only) unless --host says otherwise; runs until Ctrl-C.",
     )
     p.add_argument("run_dir", type=Path, metavar="RUN", help="run folder (with checkpoint.pt)")
-    p.add_argument("--port", type=int, default=8080, metavar="P", help="TCP port (default 8080; 0 = any free port)")
+    p.add_argument("--port", type=options.port(), default=8080, metavar="P", help="TCP port (default 8080; 0 = any free port)")
     p.add_argument("--host", metavar="H",
                    help=f"address to listen on (default {LOCAL_HOST}); e.g. 0.0.0.0 serves every interface, "
                    "so anyone who can reach this machine can see the viewer")
-    p.add_argument("--full-size", type=int, default=400, metavar="PX",
+    p.add_argument("--full-size", type=options.count(16, 4096), default=400, metavar="PX",
                    help="long side in pixels of the full-quality frame rendered when the camera stops (default 400)")
-    p.add_argument("--moving-size", type=int, metavar="PX",
+    p.add_argument("--moving-size", type=options.count(16, 4096), metavar="PX",
                    help="long side in pixels of the frames rendered while the camera moves (default: adapted so "
                    "that a frame takes about 0.1 s)")
-    p.add_argument("--threads", type=int, default=1, metavar="N",
+    p.add_argument("--threads", type=options.threads(), default=1, metavar="N",
                    help="CPU threads for rendering (default 1: measured faster than 2 on a busy 2-core machine, "
                    "and it leaves a core to the browser; try 2 on an idle machine)")
     p.set_defaults(run=run)
@@ -40,13 +41,6 @@ def add_parser(sub, name: str) -> None:
 def run(args) -> int:
     from ..viewer import Viewer  # viser loads only for this command
 
-    if not 0 <= args.port <= 65535:
-        raise VoxfuseError(f"--port {args.port}: not a TCP port (0-65535)")
-    if args.threads < 1:
-        raise VoxfuseError(f"--threads {args.threads}: expected at least 1")
-    for flag, value in (("--full-size", args.full_size), ("--moving-size", args.moving_size)):
-        if value is not None and not 16 <= value <= 4096:
-            raise VoxfuseError(f"{flag} {value}: expected 16 to 4096 pixels")
     scene, cfg, state = load_run(args.run_dir)
     viewer = Viewer(scene, host=args.host or LOCAL_HOST, port=args.port, allow_remote=args.host is not None,
                     full_size=args.full_size, moving_size=args.moving_size, render_threads=args.threads)

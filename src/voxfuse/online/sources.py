@@ -28,7 +28,6 @@ event as soon as the consumer asks for it. Captures without timestamps get ``t_k
 from __future__ import annotations
 
 import heapq
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,19 +130,6 @@ class FrameSource(Protocol):
     def __iter__(self) -> Iterator[Frame | ImuReading | FrameFailed]: ...
 
     def close(self) -> None: ...
-
-
-def parse_rate(text: str) -> float | None:
-    """``--rate``: a positive factor of real time (``1`` = real time), or ``max`` (None)."""
-    if str(text).lower() == "max":
-        return None
-    try:
-        rate = float(text)
-    except ValueError:
-        raise VoxfuseError(f"--rate {text}: expected a positive number (1 = real time) or 'max'") from None
-    if not rate > 0 or not math.isfinite(rate):
-        raise VoxfuseError(f"--rate {text}: expected a positive number (1 = real time) or 'max'")
-    return rate
 
 
 def frame_timestamps(index: CaptureIndex, fps: float | None, rate: float | None) -> tuple[np.ndarray, str]:

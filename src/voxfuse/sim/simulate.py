@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from ..camera import look_at_pose, world_rays
 from ..errors import VoxfuseError
 from ..io.common import holdout_splits
+from ..io.memory import GIB, MEMORY_SHARE, available_memory_bytes
 from ..sensors.depth_noise import kinect_depth
 from ..sensors.imu_noise import IMU_PRESETS, add_imu_noise
 from ..types import Capture, ImuSamples
@@ -120,8 +121,26 @@ def drop_depth(depth: np.ndarray, rng: np.random.Generator, keep: float = DROPOU
     return out
 
 
+#: The IMU path is evaluated at every sample at once (4x4 poses and more per sample): 10^7 samples
+#: are 14 h at 200 Hz.
+MAX_IMU_SAMPLES = 10**7
+#: Peak bytes per pixel of every frame while a capture is assembled (float64 renders, their stacks
+#: and float32 copies of RGB, depth and normals): measured 113 with 80 views of 64 x 64.
+SIM_BYTES_PER_PIXEL = 120
+
+
 def check_config(cfg: SimConfig) -> None:
-    """Raise :class:`VoxfuseError` for settings the simulator cannot honour."""
+    """Raise :class:`VoxfuseError` for settings the simulator cannot honour, before any rendering:
+    a capture that would not fit in memory, or an IMU stream too long to evaluate."""
+    need = cfg.views * cfg.width * cfg.height * SIM_BYTES_PER_PIXEL
+    available = available_memory_bytes()
+    if available is not None and need > MEMORY_SHARE * available:
+        raise VoxfuseError(f"--views {cfg.views} at --size {cfg.width}: about {need / GIB:.1f} GiB needed while simulating, "
+                           f"{available / GIB:.1f} GiB available; use fewer views or a smaller size")
+    n_imu = cfg.views / cfg.fps * cfg.imu_rate
+    if cfg.trajectory != "sphere" and n_imu > MAX_IMU_SAMPLES:
+        raise VoxfuseError(f"--views {cfg.views} at --fps {cfg.fps:g} last {cfg.views / cfg.fps:g} s: {n_imu:.3g} IMU samples "
+                           f"at --imu-rate {cfg.imu_rate:g} Hz, more than {MAX_IMU_SAMPLES:.0e}; raise --fps or lower --imu-rate")
     if cfg.fast_rotation_deg_s < 0:
         raise VoxfuseError(f"fast rotation must be >= 0 deg/s, got {cfg.fast_rotation_deg_s}")
     if cfg.fast_rotation_deg_s > 0 and cfg.trajectory == "sphere":
