@@ -5,8 +5,9 @@ names the test that checks it) by :func:`render_doc`; :func:`test_reliability_do
 fails when the committed document differs from what these tests render, so a check that is added,
 removed or changed without the document (or the other way round) fails the suite. The measured
 figures (the section between the ``measured`` markers) are written by the tests themselves:
-``VOXFUSE_UPDATE_DOCS=1 pytest tests/test_reliability.py tests/test_fuzz_loaders.py`` re-runs every
-check and rewrites the document with this machine's numbers and the date.
+``VOXFUSE_UPDATE_DOCS=1 pytest tests/test_fuzz_loaders.py tests/test_cli_options.py tests/test_reliability.py``
+re-runs every check and rewrites the document with this machine's numbers and the date (this module
+last: its final test writes the page from what the others measured).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 import pytest
 import torch
 
+import test_cli_options as cli_options
 import test_fuzz_loaders as fuzz
 from reliability_log import measured, record
 from voxfuse.cli.main import main
@@ -84,6 +86,18 @@ ROWS = [
         "test_fuzz_loaders::test_png_depth"),
     Row("each kind of bad file above through the CLI", "`error: ...` on one line, exit 2, no traceback",
         "test_fuzz_loaders::test_cli_reports_a_bad_file_in_one_line"),
+    Row("a numeric option of any command outside its range (negative, zero where not allowed, NaN, infinite, huge, "
+        "not a number)", "refused while parsing, in under a second: `error: voxfuse CMD: argument --x: expected "
+        "..., got '...'` on one line, exit 2; the range is in `--help` (table below); an option without a checked "
+        "type fails the test", "test_cli_options::test_bad_values_are_refused_in_one_line"),
+    Row("options that contradict each other or the machine (a box with MIN >= MAX, a simulation too large for the "
+        "memory or with too long an IMU stream, `--iters 0` without `--prior`)", "`error:` line naming the values, exit 2, "
+        "before any file is read", "test_cli_options::test_contradicting_options_are_refused"),
+    Row("`train --resume` with another capture, preset, `--downscale`, batch or loss setting than the run's",
+        "`error:` line naming both values (the run's from its config.json), exit 2; only the budget may change",
+        "test_cli_options::test_resume_refuses_another_capture_or_grid"),
+    Row("`train --max-seconds S`", "the loop stops within one iteration after S seconds (setup and compiling are "
+        "reported apart)", "test_cli_options::test_max_seconds_stops_within_the_budget"),
 ]
 
 #: Loader bugs the fuzzer found (each is pinned as an @example in test_fuzz_loaders.py) and the fix.
@@ -337,8 +351,9 @@ def render_doc(measured: str) -> str:
 What voxfuse guarantees when things go wrong, and the test that checks each guarantee. **This page is
 produced by tests/test_reliability.py** (its `ROWS` and `BUGS_FOUND`): `pytest tests/test_reliability.py`
 fails when this page and the checks disagree, and
-`VOXFUSE_UPDATE_DOCS=1 pytest tests/test_reliability.py tests/test_fuzz_loaders.py` re-runs every check and
-rewrites the page, including the measured figures below (that section alone depends on the machine).
+`VOXFUSE_UPDATE_DOCS=1 pytest tests/test_fuzz_loaders.py tests/test_cli_options.py tests/test_reliability.py`
+re-runs every check and rewrites the page, including the measured figures below (that section alone depends
+on the machine).
 
 | scenario | guarantee | checked by |
 |---|---|---|
@@ -369,6 +384,12 @@ rewrites the page, including the measured figures below (that section alone depe
 | loader | input that crashed | fix |
 |---|---|---|
 {bugs}
+## Numeric options (`tests/test_cli_options.py`)
+
+Checked by `voxfuse.cli.options` while the arguments are parsed; each option is fed NaN, +-infinity, text,
+and values just below and above its range (for integers also 2.5 and 10^12). `x` stands for the value.
+
+{cli_options.doc_table()}
 ## Measured
 
 {MEASURED_BEGIN}
@@ -384,7 +405,7 @@ def _measured_section(text: str) -> str:
 
 
 def test_every_row_names_an_existing_test():
-    modules = {"test_reliability": sys.modules[__name__], "test_fuzz_loaders": fuzz}
+    modules = {"test_reliability": sys.modules[__name__], "test_fuzz_loaders": fuzz, "test_cli_options": cli_options}
     for row in ROWS:
         module, name = row.test.split("::")
         assert callable(getattr(modules[module], name, None)), f"{row.test} does not exist"
@@ -397,7 +418,8 @@ def test_reliability_doc_is_current(request):
         assert request.session.testsfailed == 0, "some checks failed: the page is not rewritten"
         figures = measured
         missing = [r.test for r in ROWS if r.test not in figures]
-        assert not missing, f"run test_fuzz_loaders.py and this module to update the page; not measured: {missing}"
+        assert not missing, (f"run test_fuzz_loaders.py, test_cli_options.py and then this module to update the page; "
+                             f"not measured: {missing}")
         lines = [f"Measured {datetime.date.today().isoformat()} on {platform.machine()} ({os.cpu_count()} cores, "
                  f"Python {platform.python_version()}, torch {torch.__version__}), while other jobs shared the CPU:", ""]
         lines += [f"- `{test}`: {figures[test]}" for test in dict.fromkeys(r.test for r in ROWS)]
