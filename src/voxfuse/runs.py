@@ -7,6 +7,7 @@ through this module.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 
 from .camera import view_rays
+from .errors import VoxfuseError
 from .fields.voxel_field import VoxelField
 from .rendering.render import RenderSettings, render_chunked
 from .io import load_capture
@@ -78,5 +80,21 @@ def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
 
 
 def capture_of_run(cfg: RunConfig) -> Capture:
-    """The capture a run was trained on, loaded as its config says (format, downscale)."""
-    return load_capture(Path(cfg.capture), cfg.format, cfg.downscale)
+    """The capture a run was trained on, loaded as its config says (format, downscale, validation
+    split)."""
+    return with_validation_split(load_capture(Path(cfg.capture), cfg.format, cfg.downscale), cfg.val_every)
+
+
+def with_validation_split(capture: Capture, every: int) -> Capture:
+    """``capture`` with every ``every``-th training frame (0, every, 2 every, ...) moved from
+    ``train`` to a new ``val`` split; unchanged for ``every == 0``. A capture with its own ``val``
+    split (Blender) keeps it and is refused a second one."""
+    if every == 0:
+        return capture
+    if "val" in capture.splits:
+        raise VoxfuseError(f"{capture.source}: the capture has its own validation split; --val-every is for captures without one")
+    train = np.asarray(capture.splits["train"])
+    if every < 2 or len(train) < every:
+        raise VoxfuseError(f"{capture.source}: --val-every {every} needs at least 2 and at most the {len(train)} training frames")
+    held = np.arange(len(train)) % every == 0
+    return dataclasses.replace(capture, splits={**capture.splits, "train": train[~held], "val": train[held]})

@@ -16,13 +16,17 @@ def add_parser(sub, name: str) -> None:
         "per-image values) and RUN/contact_sheet.png (render | ground truth | error x4).",
     )
     p.add_argument("run_dir", type=Path, metavar="RUN", help="run folder written by 'voxfuse train'")
+    p.add_argument("--split", choices=["test", "val"], default="test",
+                   help="test (the final figure; RUN/metrics.json) or val (the validation frames settings are chosen on: "
+                   "Blender's val, or those `train --val-every N` held out; RUN/metrics_val.json)")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    m = evaluate_run(args.run_dir)
-    line = f"{m['n_images']} test images: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, MAE {m['mae']:.4f}"
+    m = evaluate_run(args.run_dir, split=args.split)
+    line = f"{m['n_images']} {args.split} images: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, MAE {m['mae']:.4f}"
     if m.get("depth_mae_m") is not None:
         line += f", depth MAE {m['depth_mae_m'] * 100:.1f} cm (RMSE {m['depth_rmse_m'] * 100:.1f} cm)"
-    print(line + f"; {m['render_seconds_per_image'] * 1000:.0f} ms per image -> {args.run_dir / 'metrics.json'}")
+    name = "metrics.json" if args.split == "test" else f"metrics_{args.split}.json"
+    print(line + f"; {m['render_seconds_per_image'] * 1000:.0f} ms per image -> {args.run_dir / name}")
     return 0

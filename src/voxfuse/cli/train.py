@@ -8,9 +8,10 @@ import time
 from pathlib import Path
 
 from ..errors import VoxfuseError
-from ..io import FORMATS, load_capture
+from ..io import FORMATS
 from ..io.formats import detect_format
 from ..prior.checkpoint import resolve_prior_path
+from ..runs import capture_of_run
 from ..training.checkpoint import load_checkpoint
 from ..training.config import PRESETS, RunConfig, preset
 from ..training.trainer import fit
@@ -30,6 +31,10 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--format", choices=sorted(FORMATS), help="force a format instead of detecting it")
     p.add_argument("--downscale", type=options.count(), metavar="N",
                    help="resize images, depth and intrinsics by 1/N (default 1)")
+    p.add_argument("--val-every", type=options.count(0), metavar="N",
+                   help="hold every N-th training frame out as the validation split (not trained on; `voxfuse eval "
+                   "--split val` scores it, so settings are chosen there and not on test); 0 = none (default); for "
+                   "captures without their own val split (Blender has one)")
     p.add_argument("--max-seconds", type=options.positive(), metavar="S", help="stop after S seconds of training")
     p.add_argument("--iters", type=options.count(0), metavar="N",
                    help="stop after N iterations (default %d; 0 only with --prior: the prior's prediction is the run)"
@@ -115,6 +120,7 @@ def resolve_config(args) -> RunConfig:
     cfg.capture = str(args.capture.resolve())
     cfg.format = args.format
     cfg.downscale = args.downscale or 1
+    cfg.val_every = args.val_every or 0
     cfg.bbox = tuple(args.bbox) if args.bbox else None
     return cfg
 
@@ -135,6 +141,7 @@ RUN_SHAPE = [
     ("CAPTURE", lambda a: True, lambda c: _capture_key(c.capture)),
     ("--format", lambda a: a.format, lambda c: c.format or detect_format(Path(c.capture))),
     ("--downscale", lambda a: a.downscale, lambda c: c.downscale),
+    ("--val-every", lambda a: a.val_every is not None, lambda c: c.val_every),
     ("--preset", lambda a: a.preset, _preset_of),
     ("--bbox", lambda a: a.bbox, lambda c: c.bbox),
     ("--seed", lambda a: a.seed is not None, lambda c: c.train.seed),
@@ -187,7 +194,7 @@ def run(args) -> int:
         if (args.out / "checkpoint.pt").exists():
             raise VoxfuseError(f"{args.out}: already holds a run; pass --resume to continue it or choose another --out")
         cfg = resolve_config(args)
-    capture = load_capture(Path(cfg.capture), cfg.format, cfg.downscale)
+    capture = capture_of_run(cfg)
     if capture.depths is None and cfg.train.depth_weight and args.depth_weight:
         print("note: the capture has no depth; the depth loss is off", file=sys.stderr)
     print(f"capture: {capture.source}, {capture.n_frames} frames {capture.width}x{capture.height}, "

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ..errors import VoxfuseError
 from ..io.images import write_png
 from ..runs import FittedScene, capture_of_run, load_run
 from ..types import Capture
@@ -68,13 +69,20 @@ def contact_sheet(renders, path: Path, rows: int = CONTACT_SHEET_ROWS) -> None:
     write_png(path, np.concatenate(lines, axis=0))
 
 
-def evaluate_run(run_dir: Path, progress: bool = True) -> dict:
+def evaluate_run(run_dir: Path, progress: bool = True, split: str = "test") -> dict:
+    """Score a run on its capture's ``split``: RUN/metrics.json and RUN/contact_sheet.png for the
+    test split, RUN/metrics_val.json and RUN/contact_sheet_val.png for the validation split (the
+    one settings are chosen on)."""
     run_dir = Path(run_dir)
     scene, cfg, state = load_run(run_dir)
     capture = capture_of_run(cfg)
-    metrics, renders = evaluate_scene(scene, capture, "test", progress)
+    if split not in capture.splits or len(capture.splits[split]) == 0:
+        hint = " (train with --val-every N to hold one out of the training frames)" if split == "val" else ""
+        raise VoxfuseError(f"{capture.source}: no '{split}' frames{hint}")
+    metrics, renders = evaluate_scene(scene, capture, split, progress)
     metrics["train_seconds"] = float(state["seconds"])
     metrics["train_iterations"] = int(state["it"])
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    contact_sheet(renders, run_dir / "contact_sheet.png")
+    suffix = "" if split == "test" else f"_{split}"
+    (run_dir / f"metrics{suffix}.json").write_text(json.dumps(metrics, indent=2))
+    contact_sheet(renders, run_dir / f"contact_sheet{suffix}.png")
     return metrics

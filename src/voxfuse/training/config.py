@@ -73,6 +73,9 @@ class RunConfig:
     format: str | None = None
     downscale: int = 1
     bbox: tuple[float, ...] | None = None  # lo_x lo_y lo_z hi_x hi_y hi_z
+    # Every val_every-th training frame is held out as the validation split ("val", never trained
+    # on) for captures without one (Blender has its own); 0 = none. Settings are chosen on it.
+    val_every: int = 0
     train: TrainConfig = field(default_factory=TrainConfig)
     grid: GridConfig = field(default_factory=GridConfig)
 
