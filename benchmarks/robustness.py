@@ -1,0 +1,185 @@
+"""Robustness to occluders, changing lighting and a moving object, with and without the robust
+measures (issue 8, item 5).
+
+Scenes: the first ``--chairs`` ShapeNet chairs of ``shared/data/shapenet_chairs`` (sorted by model
+id) and a room-like procedural scene (:func:`room_mesh`: a corner of a furnished room, floor and two
+low walls with a table, two chairs and a sofa from :mod:`voxfuse.sim.furniture`).
+
+Per scene, four captures by ``voxfuse simulate`` (``--views`` views at 128x128, handheld trajectory,
+Kinect depth noise, seed 0, ``--clean-test``: every 8th frame is held out and rendered without
+occluders or distractor and with fixed lighting): clean; ``--occluders K``; ``--lighting varying``;
+``--distractor``. Each is fitted with ``voxfuse train --masks off --iters N`` (a depth camera gives no
+silhouettes; an iteration budget, so the figures do not depend on the machine's load) without and
+with the robust measures: ``--robust`` (per-frame appearance + trimmed loss 0.2), and the measure
+meant for the variant alone (``--appearance`` for lighting, ``--robust-trim 0.2`` for occluders and
+the distractor). Scores: test PSNR on the clean held-out views (``voxfuse eval``) and F-score at
+1 % of the diagonal against the ground-truth mesh (``voxfuse eval-geometry``), with the drop against
+the clean capture fitted without robust measures. Target (issue 8): with the robust measures, each
+variant within 1 dB PSNR and 0.03 F-score of the clean capture. Nothing is tuned here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from _common import REPO, SHARED_DATA, machine, require, run_measured, write_json
+
+sys.path.insert(0, str(REPO / "src"))
+
+from voxfuse.sim.furniture import box_lattice, make_furniture, rotation_y  # noqa: E402
+from voxfuse.sim.meshes import ColoredMesh  # noqa: E402
+
+VARIANTS = {"clean": [], "occluders": ["--occluders", "8"], "lighting": ["--lighting", "varying"],
+            "distractor": ["--distractor"]}
+#: The fits of each capture: name -> `voxfuse train` options.
+MEASURES = {"none": [], "robust": ["--robust"], "appearance": ["--appearance"], "trim": ["--robust-trim", "0.2"]}
+FITS = {"clean": ("none", "robust"), "occluders": ("none", "robust", "trim"), "lighting": ("none", "robust", "appearance"),
+        "distractor": ("none", "robust", "trim")}
+TARGET_PSNR_DB, TARGET_FSCORE = 1.0, 0.03
+
+
+def _slab(lo, hi, color_fn, spacing: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A closed box from ``lo`` to ``hi`` (metres) on a lattice of ``spacing``, coloured by ``color_fn(xyz)``."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    v, f = box_lattice(hi - lo, spacing)
+    v = v + 0.5 * (lo + hi)
+    return v, f, color_fn(v)
+
+
+def _placed(category: str, index: int, x: float, z: float, yaw_deg: float):
+    """Furniture ``index`` of ``category`` at its real size (metres), standing on y = 0, turned by
+    ``yaw_deg`` about +y and moved to ``(x, z)``."""
+    obj = make_furniture(category, index)
+    mesh = obj.mesh
+    v = mesh.vertices * float(np.linalg.norm(obj.params["size_m"]))
+    v[:, 1] -= v[:, 1].min()
+    v = v @ rotation_y(np.radians(yaw_deg)).T + [x, 0.0, z]
+    return v, mesh.faces, mesh.vertex_colors
+
+
+def room_mesh() -> ColoredMesh:
+    """A furnished corner of a room, 3.2 x 2.6 m: a chequered floor (0.4 m tiles), a striped back
+    wall and a plain left wall, both 0.6 m high (cut away, so that the handheld orbit sees in), a
+    table with two chairs in front of it and a sofa against the back wall."""
+    checks = lambda v: np.where(((np.floor(v[:, 0] / 0.4) + np.floor(v[:, 2] / 0.4)) % 2 == 0)[:, None],  # noqa: E731
+                                [0.80, 0.72, 0.58], [0.45, 0.33, 0.22])
+    stripes = lambda v: np.where((np.floor(v[:, 0] / 0.2) % 2 == 0)[:, None], [0.85, 0.85, 0.78], [0.62, 0.70, 0.78])  # noqa: E731
+    plain = lambda v: np.tile([0.75, 0.55, 0.50], (len(v), 1))  # noqa: E731
+    parts = [_slab((-1.6, -0.06, -1.3), (1.6, 0.0, 1.3), checks),
+             _slab((-1.6, 0.0, 1.22), (1.6, 0.6, 1.3), stripes),
+             _slab((-1.6, 0.0, -1.3), (-1.52, 0.6, 1.22), plain),
+             _placed("table", 0, 0.1, -0.3, 0.0),
+             _placed("chair", 0, -0.3, -0.85, 180.0),
+             _placed("chair", 1, 0.5, -0.85, 180.0),
+             _placed("sofa", 0, 0.2, 0.75, 0.0)]
+    offsets = np.cumsum([0] + [len(v) for v, _, _ in parts])
+    return ColoredMesh(np.concatenate([v for v, _, _ in parts]), np.concatenate([f + o for (_, f, _), o in zip(parts, offsets)]),
+                       np.concatenate([c for _, _, c in parts]))
+
+
+def scenes(n_chairs: int, work: Path) -> dict[str, Path]:
+    """Scene name -> mesh file: the first ``n_chairs`` chairs and the room (written as PLY)."""
+    root = require(SHARED_DATA / "shapenet_chairs")
+    out = {f"chair_{p.parts[-3][:8]}": p for p in sorted(root.glob("*/*/models/model_normalized.obj"))[:n_chairs]}
+    room = work / "room.ply"
+    room.parent.mkdir(parents=True, exist_ok=True)
+    room_mesh().to_trimesh().export(room)
+    out["room"] = room
+    return out
+
+
+def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
+    train = run_measured(["train", str(cap), "--out", str(run), "--iters", str(iters), "--masks", "off", "--quiet",
+                          *MEASURES[measure]])
+    run_measured(["eval", str(run)])
+    run_measured(["eval-geometry", str(run), "--gt", str(cap)])
+    m = json.loads((run / "metrics.json").read_text())
+    g = json.loads((run / "geometry.json").read_text())
+    s = json.loads((run / "train_summary.json").read_text())
+    return {"psnr": round(m["psnr"], 3), "ssim": round(m["ssim"], 4), "fscore": round(g["fscore"], 4),
+            "precision": round(g["precision"], 4), "recall": round(g["recall"], 4), "chamfer_l1": round(g["chamfer_l1"], 5),
+            "iterations": s["iterations"], "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"]}
+
+
+def with_drops(rows: list[dict]) -> list[dict]:
+    """Each row with its drop against the scene's clean capture fitted without robust measures, and
+    (for the variants with a robust measure) whether it is within the target."""
+    ref = {r["scene"]: r for r in rows if r["variant"] == "clean" and r["measure"] == "none" and "failed" not in r}
+    for r in rows:
+        c = ref.get(r["scene"])
+        if c is None or "failed" in r:
+            continue
+        r["psnr_drop"] = round(c["psnr"] - r["psnr"], 3)
+        r["fscore_drop"] = round(c["fscore"] - r["fscore"], 4)
+        if r["variant"] != "clean" and r["measure"] != "none":
+            r["within_target"] = bool(r["psnr_drop"] <= TARGET_PSNR_DB and r["fscore_drop"] <= TARGET_FSCORE)
+    return rows
+
+
+def mean_rows(rows: list[dict]) -> list[dict]:
+    """Mean over the scenes of each (variant, measure) pair: all scenes, and the chairs alone."""
+    out = []
+    for label, pick in (("mean (all)", lambda r: True), ("mean (chairs)", lambda r: r["scene"].startswith("chair"))):
+        for variant, measures in FITS.items():
+            for measure in measures:
+                sel = [r for r in rows if pick(r) and r["variant"] == variant and r["measure"] == measure and "psnr_drop" in r]
+                if sel:
+                    out.append({"scene": label, "variant": variant, "measure": measure,
+                                **{k: round(float(np.mean([r[k] for r in sel])), 4) for k in ("psnr", "fscore", "psnr_drop", "fscore_drop")}})
+    return out
+
+
+def table(rows: list[dict]) -> str:
+    head = "| scene | variant | measures | test PSNR (dB) | drop | F@1% | drop | within target |\n|---|---|---|---|---|---|---|---|"
+    lines = [head]
+    for r in rows:
+        if "psnr_drop" not in r:
+            lines.append(f"| {r['scene']} | {r['variant']} | {r['measure']} | {r.get('failed', 'no clean reference')} | | | | |")
+            continue
+        ok = {True: "yes", False: "**no**"}.get(r.get("within_target"), "")
+        lines.append(f"| {r['scene']} | {r['variant']} | {r['measure']} | {r['psnr']:.2f} | {r['psnr_drop']:+.2f} | "
+                     f"{r['fscore']:.3f} | {r['fscore_drop']:+.3f} | {ok} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("bench_output"))
+    p.add_argument("--chairs", type=int, default=3, help="how many chairs (the first by model id)")
+    p.add_argument("--views", type=int, default=40, help="frames per capture (every 8th is a test frame)")
+    p.add_argument("--iters", type=int, default=300, help="iterations per fit")
+    args = p.parse_args()
+    work = args.out / "robustness"
+    rows = []
+    for scene, mesh in scenes(args.chairs, work).items():
+        for variant, options in VARIANTS.items():
+            case = work / scene / variant
+            shutil.rmtree(case, ignore_errors=True)
+            cap = case / "capture"
+            run_measured(["simulate", str(mesh), "--out", str(cap), "--views", str(args.views), "--size", "128",
+                          "--trajectory", "handheld", "--depth-noise", "kinect", "--seed", "0", "--clean-test", *options])
+            for measure in FITS[variant]:
+                row = {"scene": scene, "variant": variant, "measure": measure}
+                try:
+                    row.update(fit_and_score(cap, case / f"run_{measure}", measure, args.iters))
+                except SystemExit as exc:  # a collapsed fit (exit 3) is a result: kept in the table
+                    row["failed"] = str(exc)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    rows = with_drops(rows)
+    means = mean_rows(rows)
+    print(table(rows + means))
+    write_json(args.out / "robustness.json", {
+        "benchmark": "robustness", "machine": machine(), "iters": args.iters, "views": args.views,
+        "variants": VARIANTS, "measures": MEASURES, "targets": {"psnr_db": TARGET_PSNR_DB, "fscore": TARGET_FSCORE},
+        "rows": rows, "means": means})
+
+
+if __name__ == "__main__":
+    main()
