@@ -244,12 +244,15 @@ def growth_due(state: TrainState, cfg: RunConfig, progress: float) -> bool:
     return k > 0 or int(state.scene.field.occupancy(t.occupancy_alpha).sum()) >= MIN_OCCUPIED_CELLS
 
 
+def refining(state: TrainState) -> bool:
+    """Whether the pose corrections are live: from the first growth on, once there is a surface to
+    align to."""
+    return state.poses is not None and state.grown > 0
+
+
 def current_poses(state: TrainState, data: TrainFrames) -> torch.Tensor:
-    """``world_from_cam`` of the training frames: given, or corrected (refinement starts after the
-    coarse phase, once there is a surface to align to)."""
-    if state.poses is not None and state.grown:
-        return state.poses.poses()
-    return data.given_poses()
+    """``world_from_cam`` of the training frames: given, or corrected while :func:`refining`."""
+    return state.poses.poses() if refining(state) else data.given_poses()
 
 
 def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: float) -> tuple[float, float]:
@@ -280,7 +283,7 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
         margin = t.line_of_sight_margin_voxels * scene.field.voxel_size
         t_star = t_from_z(depth_gt, rays.dir_z_cam)
         loss = loss + t.line_of_sight_weight * line_of_sight_loss(out.weights, s.t, s.ray_ids, t_star, margin)
-    if state.poses is not None and state.grown and t.gyro_weight > 0:
+    if refining(state) and t.gyro_weight > 0:
         gyro = state.poses.gyro_loss(poses)
         if gyro is not None:
             loss = loss + t.gyro_weight * gyro
@@ -291,7 +294,7 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     for group in state.opt_dense.param_groups:
         group["lr"] = group["initial_lr"] * lr_scale
     state.opt_dense.step()
-    if state.poses is not None and state.grown:
+    if refining(state):
         state.poses.step(lr_scale)
     if state.appearance is not None:
         state.appearance.step(lr_scale)
