@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+
 from ..errors import VoxfuseError
 
 #: Seeds go to numpy and torch generators, whose common range this is.
