@@ -30,6 +30,8 @@ RANGES = {
     ("train", "--checkpoint-every"): ">= 0",
     ("train", "--bbox"): "finite",
     ("train", "--depth-weight"): ">= 0",
+    ("train", "--tv-density"): ">= 0",
+    ("train", "--tv-features"): ">= 0",
     ("train", "--depth-seed"): "0 <= x < 1",
     ("train", "--batch-rays"): "from 1 to 65536",
     ("train", "--robust-trim"): "0 <= x < 1",

@@ -53,6 +53,11 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--background", choices=["auto", "white", "black", "learned"],
                    help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned)")
     p.add_argument("--depth-weight", type=options.nonnegative(), help="weight of the L1 depth loss (metres)")
+    p.add_argument("--tv-density", type=options.nonnegative(), metavar="W",
+                   help="weight of the squared total variation of the density grid (smoothness, from the first growth on; "
+                   "default 0 = off)")
+    p.add_argument("--tv-features", type=options.nonnegative(), metavar="W",
+                   help="weight of the squared total variation of the feature grid (default 0 = off)")
     p.add_argument("--depth-seed", type=options.fraction(below_one=True), metavar="ALPHA",
                    help="start the density at step opacity ALPHA around the measured depth (0 = off, the default)")
     p.add_argument("--batch-rays", type=options.batch_rays(), help="rays per iteration")
@@ -91,6 +96,10 @@ def resolve_config(args) -> RunConfig:
             train["iters"] = 10**9  # the time budget decides
     if args.depth_weight is not None:
         train["depth_weight"] = args.depth_weight
+    if args.tv_density is not None:
+        train["tv_density"] = args.tv_density
+    if args.tv_features is not None:
+        train["tv_features"] = args.tv_features
     if args.batch_rays is not None:
         train["batch_rays"] = args.batch_rays
     if args.depth_seed is not None:
@@ -147,6 +156,8 @@ RUN_SHAPE = [
     ("--seed", lambda a: a.seed is not None, lambda c: c.train.seed),
     ("--batch-rays", lambda a: a.batch_rays, lambda c: c.train.batch_rays),
     ("--depth-weight", lambda a: a.depth_weight is not None, lambda c: c.train.depth_weight),
+    ("--tv-density", lambda a: a.tv_density is not None, lambda c: c.train.tv_density),
+    ("--tv-features", lambda a: a.tv_features is not None, lambda c: c.train.tv_features),
     ("--depth-seed", lambda a: a.depth_seed is not None, lambda c: c.train.depth_seed_alpha),
     ("--background", lambda a: a.background, lambda c: c.train.background),
     ("--masks", lambda a: a.masks, lambda c: c.train.masks),

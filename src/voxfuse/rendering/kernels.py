@@ -270,3 +270,33 @@ def adam_update_rows(param, grad, m, v, rows, lr, beta1, beta2, eps, bc1, bc2):
             v[r, c] = vv
             param[r, c] -= lr[c] * (mm / bc1) / (np.sqrt(vv / bc2) + eps)
             grad[r, c] = 0.0
+
+
+@nb.njit(parallel=True, **_JIT)
+def add_smoothness_grad_rows(grid, grad, rows, weight):
+    """For each listed vertex ``v`` (flat index over ``X * Y * Z``) of the ``[X, Y, Z, C]`` grid:
+    ``grad[v] += weight * sum_{n in N6(v)} (grid[v] - grid[n])``, the gradient with respect to
+    ``grid[v]`` of ``weight / 2 * sum over grid edges (u, n) of |grid[u] - grid[n]|^2`` (the squared
+    total variation; neighbours outside the grid are left out). Other vertices are untouched."""
+    nx, ny, nz, nc = grid.shape
+    for q in nb.prange(rows.shape[0]):
+        r = rows[q]
+        i = r // (ny * nz)
+        j = (r // nz) % ny
+        k = r % nz
+        for c in range(nc):
+            g = grid[i, j, k, c]
+            acc = 0.0
+            if i > 0:
+                acc += g - grid[i - 1, j, k, c]
+            if i < nx - 1:
+                acc += g - grid[i + 1, j, k, c]
+            if j > 0:
+                acc += g - grid[i, j - 1, k, c]
+            if j < ny - 1:
+                acc += g - grid[i, j + 1, k, c]
+            if k > 0:
+                acc += g - grid[i, j, k - 1, c]
+            if k < nz - 1:
+                acc += g - grid[i, j, k + 1, c]
+            grad[i, j, k, c] += weight * acc
