@@ -107,6 +107,13 @@ def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
             "iterations": s["iterations"], "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"]}
 
 
+def failure(run: Path, exc: SystemExit) -> str:
+    """Why a fit has no scores: the collapse found by `voxfuse train` (exit 3), else the error."""
+    summary = run / "train_summary.json"
+    reasons = json.loads(summary.read_text())["health"]["reasons"] if summary.is_file() else []
+    return "collapsed: " + "; ".join(reasons) if reasons else str(exc)
+
+
 def with_drops(rows: list[dict]) -> list[dict]:
     """Each row with its drop against the scene's clean capture fitted without robust measures, and
     (for the variants with a robust measure) whether it is within the target."""
@@ -169,7 +176,7 @@ def main() -> None:
                 try:
                     row.update(fit_and_score(cap, case / f"run_{measure}", measure, args.iters))
                 except SystemExit as exc:  # a collapsed fit (exit 3) is a result: kept in the table
-                    row["failed"] = str(exc)
+                    row["failed"] = failure(case / f"run_{measure}", exc)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     rows = with_drops(rows)
