@@ -37,11 +37,22 @@ class Background:
         return cls(torch.logit(rgb), learned=False)
 
     @classmethod
-    def trainable(cls) -> "Background":
-        return cls(torch.zeros(3, requires_grad=True), learned=True)
+    def trainable(cls, start_rgb=(0.5, 0.5, 0.5)) -> "Background":
+        """A learned colour starting at ``start_rgb`` (kept within 0.02-0.98, where the sigmoid is
+        not saturated)."""
+        rgb = torch.as_tensor(np.clip(np.asarray(start_rgb, np.float64), 0.02, 0.98), dtype=torch.float32)
+        return cls(torch.logit(rgb).requires_grad_(True), learned=True)
 
     def rgb(self) -> torch.Tensor:
         return torch.sigmoid(self.logits)
+
+
+def border_colour(images: np.ndarray) -> np.ndarray:
+    """Median colour of the outermost pixel ring of ``[N, H, W, 3]`` views: where a learned
+    background starts (an object in the middle of the frame leaves the ring to the background; a
+    room's ring is some wall, which the field covers anyway)."""
+    ring = np.concatenate([images[:, 0], images[:, -1], images[:, :, 0], images[:, :, -1]], axis=1)
+    return np.median(ring.reshape(-1, 3), axis=0)
 
 
 @dataclass

@@ -14,7 +14,7 @@ from ..encoders.lifting import Views
 from ..errors import VoxfuseError
 from ..fields.bounds import look_at_centre
 from ..fields.voxel_field import GridConfig, VoxelField
-from ..runs import Background
+from ..runs import Background, border_colour
 from ..types import Capture
 from .checkpoint import LoadedPrior, load_prior, resolve_prior_path
 from .config import PriorConfig
@@ -69,13 +69,6 @@ def field_config(grid_config: GridConfig, prior_cfg: PriorConfig) -> GridConfig:
     return dataclasses.replace(grid_config, **{k: getattr(prior_cfg.field, k) for k in DECODER_KEYS})
 
 
-def border_colour(images: np.ndarray) -> np.ndarray:
-    """Median colour of the outermost pixel ring of the views: the background estimate for captures
-    that do not state theirs (objects are in the middle of the frame)."""
-    ring = np.concatenate([images[:, 0], images[:, -1], images[:, :, 0], images[:, :, -1]], axis=1)
-    return np.median(ring.reshape(-1, 3), axis=0)
-
-
 @lru_cache(maxsize=4)
 def _cached_prior(path: str) -> LoadedPrior:
     return load_prior(path)
@@ -114,6 +107,5 @@ def initial_field_from_prior(prior_path, capture: Capture, grid_config: GridConf
     if capture.background is not None:
         background = Background.fixed(capture.background)
     else:
-        start = Background.fixed(border_colour(capture.images[idx]))
-        background = Background(start.logits.clone().requires_grad_(True), learned=True)
+        background = Background.trainable(border_colour(capture.images[idx]))
     return field, background

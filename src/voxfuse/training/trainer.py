@@ -29,7 +29,7 @@ from ..fields.voxel_field import VoxelField
 from ..io.formats import detect_format
 from ..io.posed_transforms import source_files, write_posed_transforms
 from ..rendering.render import RenderSettings, render_rays
-from ..runs import Background, FittedScene
+from ..runs import Background, FittedScene, border_colour
 from ..types import Capture
 from .checkpoint import BackgroundCheckpointer, save_checkpoint
 from .config import RunConfig
@@ -116,7 +116,7 @@ def initial_state(capture: Capture, cfg: RunConfig, start: tuple[VoxelField, Bac
             "fixed": lambda: Background.fixed(capture.background),
             "white": lambda: Background.fixed((1.0, 1.0, 1.0)),
             "black": lambda: Background.fixed((0.0, 0.0, 0.0)),
-            "learned": Background.trainable,
+            "learned": lambda: Background.trainable(border_colour(capture.images[train_idx])),
         }[mode]()
     if start is None:
         scene = FittedScene(field, bg, field.occupancy(0.0), RenderSettings(weight_threshold=0.0))
