@@ -90,11 +90,11 @@ def use_masks(capture: Capture, cfg: RunConfig) -> bool:
     return mode != "off" and capture.masks is not None and cfg.train.mask_weight > 0
 
 
-def initial_state(capture: Capture, cfg: RunConfig, start: tuple[VoxelField, Background] | None = None) -> TrainState:
+def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = None) -> TrainState:
     """The state before the first iteration: an empty coarse grid on the scene box (seeded from
-    depth when asked), or ``start``, a field and background predicted by a learned prior
-    (:func:`prior_start`), which begins where the coarse phase would end (decoder on, one growth
-    counted, empty cells skipped)."""
+    depth when asked), or ``start``, a field predicted by a learned prior (:func:`prior_start`),
+    which begins where the coarse phase would end (decoder on, one growth counted, empty cells
+    skipped). A learned background starts at the training views' border colour."""
     train_idx = capture.splits["train"]
     t = cfg.train
     if start is None:
@@ -103,25 +103,21 @@ def initial_state(capture: Capture, cfg: RunConfig, start: tuple[VoxelField, Bac
         field.use_decoder = False  # coarse phase
         if capture.depths is not None and t.depth_seed_alpha > 0:
             field.seed_density(depth_points(capture, train_idx, seed=t.seed), t.depth_seed_alpha)
+        occupancy, settings = field.occupancy(0.0), RenderSettings(weight_threshold=0.0)
     else:
-        field = start[0]
+        field = start
         field.use_decoder = True
+        occupancy, settings = field.occupancy(t.occupancy_alpha), RenderSettings(weight_threshold=t.weight_threshold)
     mode = t.background
     if mode == "auto":
         mode = "fixed" if capture.background is not None else "learned"
-    if start is not None and t.background == "auto":
-        bg = start[1]
-    else:
-        bg = {
-            "fixed": lambda: Background.fixed(capture.background),
-            "white": lambda: Background.fixed((1.0, 1.0, 1.0)),
-            "black": lambda: Background.fixed((0.0, 0.0, 0.0)),
-            "learned": lambda: Background.trainable(border_colour(capture.images[train_idx])),
-        }[mode]()
-    if start is None:
-        scene = FittedScene(field, bg, field.occupancy(0.0), RenderSettings(weight_threshold=0.0))
-    else:
-        scene = FittedScene(field, bg, field.occupancy(t.occupancy_alpha), RenderSettings(weight_threshold=t.weight_threshold))
+    bg = {
+        "fixed": lambda: Background.fixed(capture.background),
+        "white": lambda: Background.fixed((1.0, 1.0, 1.0)),
+        "black": lambda: Background.fixed((0.0, 0.0, 0.0)),
+        "learned": lambda: Background.trainable(border_colour(capture.images[train_idx])),
+    }[mode]()
+    scene = FittedScene(field, bg, occupancy, settings)
     opt_d, opt_f = _grid_optimisers(cfg, field)
     poses = None
     if t.refine_poses:
@@ -131,14 +127,14 @@ def initial_state(capture: Capture, cfg: RunConfig, start: tuple[VoxelField, Bac
                       grown=0 if start is None else 1, history=[], poses=poses, appearance=appearance, notes=[])
 
 
-def prior_start(capture: Capture, cfg: RunConfig) -> tuple[VoxelField, Background]:
+def prior_start(capture: Capture, cfg: RunConfig) -> VoxelField:
     """The prior's prediction from the capture's training views (``cfg.train.prior``), as a start;
     ``cfg.grid`` takes the prior's decoder settings so that the run reloads the same decoder."""
     from ..prior.predict import initial_field_from_prior  # torch encoder: only imported with --prior
 
-    field, bg = initial_field_from_prior(cfg.train.prior, capture, cfg.grid)
+    field, _ = initial_field_from_prior(cfg.train.prior, capture, cfg.grid)  # its background: as initial_state's
     cfg.grid = field.cfg
-    return field, bg
+    return field
 
 
 def state_dict(state: TrainState, cfg: RunConfig) -> dict:
