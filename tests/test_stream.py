@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import _thread
 import json
+import signal
 
 import numpy as np
 import pytest
@@ -353,6 +354,8 @@ class InterruptingPoses(GivenPoses):
 
 
 def test_ctrl_c_saves_the_map_so_far_as_a_valid_run(tmp_path, nerfstudio_dir):
+    # interrupt_main does nothing unless Python handles SIGINT (seen failing only late in a full run)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, signal.getsignal(signal.SIGINT)
     source = CaptureReplay(nerfstudio_dir, rate=None)
     with pytest.raises(KeyboardInterrupt):
         run_stream(source, preset("tiny"), tmp_path / "run", InterruptingPoses(6), quiet=True)

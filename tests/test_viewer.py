@@ -304,7 +304,13 @@ def test_cli_serves_the_viewer_on_loopback_until_ctrl_c(run_dir):
                 assert sock.connect_ex((outward, port)) != 0
     finally:
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
+        try:
+            out, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # say whether the child ignored or blocked SIGINT (bit 2 of the masks)
+            masks = [ln for ln in Path(f"/proc/{proc.pid}/status").read_text().splitlines() if ln.startswith(("SigBlk", "SigIgn"))]
+            proc.kill()
+            raise AssertionError(f"voxfuse view did not stop within 60 s of SIGINT; its signal masks: {masks}; "
+                                 f"parent's SIGINT handler {signal.getsignal(signal.SIGINT)}") from None
     assert proc.returncode == 0, err
     assert "viewer stopped" in out
     assert "cameras not shown" not in err  # the capture's cameras were found and drawn
