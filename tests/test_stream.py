@@ -354,11 +354,15 @@ class InterruptingPoses(GivenPoses):
 
 
 def test_ctrl_c_saves_the_map_so_far_as_a_valid_run(tmp_path, nerfstudio_dir):
-    # interrupt_main does nothing unless Python handles SIGINT (seen failing only late in a full run)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, signal.getsignal(signal.SIGINT)
+    # interrupt_main does nothing unless Python handles SIGINT; late in a full local run something
+    # earlier had left it ignored (SIG_IGN; the culprit is not found yet), so the test sets what it needs.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     source = CaptureReplay(nerfstudio_dir, rate=None)
-    with pytest.raises(KeyboardInterrupt):
-        run_stream(source, preset("tiny"), tmp_path / "run", InterruptingPoses(6), quiet=True)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_stream(source, preset("tiny"), tmp_path / "run", InterruptingPoses(6), quiet=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     summary = json.loads((tmp_path / "run" / "stream_summary.json").read_text())
     assert summary["interrupted"] is True and summary["keyframes"] >= 1
     scene, cfg, _ = load_run(tmp_path / "run")

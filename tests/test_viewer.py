@@ -290,8 +290,11 @@ def _outward_address() -> str | None:
 def test_cli_serves_the_viewer_on_loopback_until_ctrl_c(run_dir):
     port = _free_port()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # The child starts with SIGINT at its default (a Ctrl-C), whatever this process inherited or an
+    # earlier test left (late in a full local run SIGINT was found ignored, which children inherit).
     proc = subprocess.Popen([sys.executable, "-m", "voxfuse.cli.main", "view", str(run_dir), "--port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()
         assert f"at http://127.0.0.1:{port} " in line, line + proc.stderr.read()
