@@ -129,29 +129,40 @@ def with_drops(rows: list[dict]) -> list[dict]:
     return rows
 
 
-def mean_rows(rows: list[dict]) -> list[dict]:
-    """Mean over the scenes of each (variant, measure) pair: all scenes, and the chairs alone."""
+def summary(rows: list[dict]) -> list[dict]:
+    """Per (variant, measure): the mean drops over the scenes whose fit did not collapse (``n`` of
+    them) and in how many of those the target is met."""
     out = []
-    for label, pick in (("mean (all)", lambda r: True), ("mean (chairs)", lambda r: r["scene"].startswith("chair"))):
-        for variant, measures in FITS.items():
-            for measure in measures:
-                sel = [r for r in rows if pick(r) and r["variant"] == variant and r["measure"] == measure and "psnr_drop" in r]
-                if sel:
-                    out.append({"scene": label, "variant": variant, "measure": measure,
-                                **{k: round(float(np.mean([r[k] for r in sel])), 4) for k in ("psnr", "fscore", "psnr_drop", "fscore_drop")}})
+    for variant, measures in FITS.items():
+        for measure in measures:
+            sel = [r for r in rows if r["variant"] == variant and r["measure"] == measure and "psnr_drop" in r]
+            entry = {"variant": variant, "measure": measure, "n": len(sel),
+                     "collapsed": sum(1 for r in rows if r["variant"] == variant and r["measure"] == measure and "failed" in r)}
+            if sel:
+                entry.update({k: round(float(np.mean([r[k] for r in sel])), 4) for k in ("psnr", "fscore", "psnr_drop", "fscore_drop")})
+            if variant != "clean" and measure != "none":
+                entry["within_target"] = sum(r["within_target"] for r in sel)
+            out.append(entry)
     return out
 
 
 def table(rows: list[dict]) -> str:
-    head = "| scene | variant | measures | test PSNR (dB) | drop | F@1% | drop | within target |\n|---|---|---|---|---|---|---|---|"
-    lines = [head]
-    for r in rows:
-        if "psnr_drop" not in r:
-            lines.append(f"| {r['scene']} | {r['variant']} | {r['measure']} | {r.get('failed', 'no clean reference')} | | | | |")
-            continue
-        ok = {True: "yes", False: "**no**"}.get(r.get("within_target"), "")
-        lines.append(f"| {r['scene']} | {r['variant']} | {r['measure']} | {r['psnr']:.2f} | {r['psnr_drop']:+.2f} | "
-                     f"{r['fscore']:.3f} | {r['fscore_drop']:+.3f} | {ok} |")
+    """One line per (variant, measure): test PSNR / F-score per scene, the mean drops against the
+    clean capture without measures, and in how many scenes the target is met."""
+    names = list(dict.fromkeys(r["scene"] for r in rows))
+    cell = {(r["scene"], r["variant"], r["measure"]): r for r in rows}
+    lines = ["| variant | measures | " + " | ".join(f"{n} PSNR / F@1%" for n in names) +
+             " | mean PSNR drop (dB) | mean F drop | target met |",
+             "|---|---|" + "---|" * len(names) + "---|---|---|"]
+    for e in summary(rows):
+        cells = []
+        for n in names:
+            r = cell.get((n, e["variant"], e["measure"]), {})
+            cells.append("collapsed" if "failed" in r else f"{r['psnr']:.2f} / {r['fscore']:.3f}" if "psnr" in r else "")
+        of_n = f" ({e['n']} fits)" if e["collapsed"] else ""
+        drops = f"{e['psnr_drop']:+.2f}{of_n} | {e['fscore_drop']:+.3f}{of_n}" if e["n"] else " | "
+        met = f"{e['within_target']} of {e['n'] + e['collapsed']}" if "within_target" in e else ""
+        lines.append(f"| {e['variant']} | {e['measure']} | " + " | ".join(cells) + f" | {drops} | {met} |")
     return "\n".join(lines)
 
 
@@ -161,7 +172,11 @@ def main() -> None:
     p.add_argument("--chairs", type=int, default=3, help="how many chairs (the first by model id)")
     p.add_argument("--views", type=int, default=40, help="frames per capture (every 8th is a test frame)")
     p.add_argument("--iters", type=int, default=300, help="iterations per fit")
+    p.add_argument("--table", action="store_true", help="only print the table of OUT/robustness.json again")
     args = p.parse_args()
+    if args.table:
+        print(table(json.loads((args.out / "robustness.json").read_text())["rows"]))
+        return
     work = args.out / "robustness"
     rows = []
     for scene, mesh in scenes(args.chairs, work).items():
@@ -180,12 +195,11 @@ def main() -> None:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     rows = with_drops(rows)
-    means = mean_rows(rows)
-    print(table(rows + means))
+    print(table(rows))
     write_json(args.out / "robustness.json", {
         "benchmark": "robustness", "machine": machine(), "iters": args.iters, "views": args.views,
         "variants": VARIANTS, "measures": MEASURES, "targets": {"psnr_db": TARGET_PSNR_DB, "fscore": TARGET_FSCORE},
-        "rows": rows, "means": means})
+        "rows": rows, "summary": summary(rows)})
 
 
 if __name__ == "__main__":
