@@ -94,7 +94,8 @@ def scenes(n_chairs: int, work: Path) -> dict[str, Path]:
     return out
 
 
-def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
+def fit_and_score(cap: Path, run: Path, measure: str, iters: int, keep_checkpoints: bool) -> dict:
+    """Fit, score and (unless ``keep_checkpoints``) delete the run's checkpoints: 44 fits keep 28 GB."""
     train = run_measured(["train", str(cap), "--out", str(run), "--iters", str(iters), "--masks", "off", "--quiet",
                           *MEASURES[measure]])
     run_measured(["eval", str(run)])
@@ -102,6 +103,8 @@ def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
     m = json.loads((run / "metrics.json").read_text())
     g = json.loads((run / "geometry.json").read_text())
     s = json.loads((run / "train_summary.json").read_text())
+    for checkpoint in [] if keep_checkpoints else run.glob("checkpoint*.pt"):
+        checkpoint.unlink()
     return {"psnr": round(m["psnr"], 3), "ssim": round(m["ssim"], 4), "fscore": round(g["fscore"], 4),
             "precision": round(g["precision"], 4), "recall": round(g["recall"], 4), "chamfer_l1": round(g["chamfer_l1"], 5),
             "iterations": s["iterations"], "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"]}
@@ -172,6 +175,7 @@ def main() -> None:
     p.add_argument("--chairs", type=int, default=3, help="how many chairs (the first by model id)")
     p.add_argument("--views", type=int, default=40, help="frames per capture (every 8th is a test frame)")
     p.add_argument("--iters", type=int, default=300, help="iterations per fit")
+    p.add_argument("--keep-checkpoints", action="store_true", help="keep each run's checkpoints (about 0.7 GB a run)")
     p.add_argument("--table", action="store_true", help="only print the table of OUT/robustness.json again")
     args = p.parse_args()
     if args.table:
@@ -189,7 +193,7 @@ def main() -> None:
             for measure in FITS[variant]:
                 row = {"scene": scene, "variant": variant, "measure": measure}
                 try:
-                    row.update(fit_and_score(cap, case / f"run_{measure}", measure, args.iters))
+                    row.update(fit_and_score(cap, case / f"run_{measure}", measure, args.iters, args.keep_checkpoints))
                 except SystemExit as exc:  # a collapsed fit (exit 3) is a result: kept in the table
                     row["failed"] = failure(case / f"run_{measure}", exc)
                 rows.append(row)
