@@ -94,8 +94,7 @@ def scenes(n_chairs: int, work: Path) -> dict[str, Path]:
     return out
 
 
-def fit_and_score(cap: Path, run: Path, measure: str, iters: int, keep_checkpoints: bool) -> dict:
-    """Fit, score and (unless ``keep_checkpoints``) delete the run's checkpoints: 44 fits keep 28 GB."""
+def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
     train = run_measured(["train", str(cap), "--out", str(run), "--iters", str(iters), "--masks", "off", "--quiet",
                           *MEASURES[measure]])
     run_measured(["eval", str(run)])
@@ -103,8 +102,6 @@ def fit_and_score(cap: Path, run: Path, measure: str, iters: int, keep_checkpoin
     m = json.loads((run / "metrics.json").read_text())
     g = json.loads((run / "geometry.json").read_text())
     s = json.loads((run / "train_summary.json").read_text())
-    for checkpoint in [] if keep_checkpoints else run.glob("checkpoint*.pt"):
-        checkpoint.unlink()
     return {"psnr": round(m["psnr"], 3), "ssim": round(m["ssim"], 4), "fscore": round(g["fscore"], 4),
             "precision": round(g["precision"], 4), "recall": round(g["recall"], 4), "chamfer_l1": round(g["chamfer_l1"], 5),
             "iterations": s["iterations"], "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"]}
@@ -193,9 +190,11 @@ def main() -> None:
             for measure in FITS[variant]:
                 row = {"scene": scene, "variant": variant, "measure": measure}
                 try:
-                    row.update(fit_and_score(cap, case / f"run_{measure}", measure, args.iters, args.keep_checkpoints))
+                    row.update(fit_and_score(cap, case / f"run_{measure}", measure, args.iters))
                 except SystemExit as exc:  # a collapsed fit (exit 3) is a result: kept in the table
                     row["failed"] = failure(case / f"run_{measure}", exc)
+                for checkpoint in [] if args.keep_checkpoints else (case / f"run_{measure}").glob("checkpoint*.pt"):
+                    checkpoint.unlink()  # 0.7 GB a run: the 44 fits would keep 28 GB
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     rows = with_drops(rows)
