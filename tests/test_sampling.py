@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from voxfuse.rendering.sampling import march_rays, march_rays_reference
@@ -44,20 +45,25 @@ def test_empty_grid_and_missing_rays_give_no_samples():
     assert len(march_rays(away, LO, HI, np.ones((3, 3, 3), bool), 0.05)) == 0
 
 
-def test_visible_marching_matches_march_then_weight_mask():
+@pytest.mark.parametrize("cells", [8, 64])  # 64: whole blocks are empty and skipped
+def test_visible_marching_matches_march_then_weight_mask(cells):
     from voxfuse.rendering.compositing import composite_weights
     from voxfuse.rendering.interp import trilinear_reference
     from voxfuse.rendering.sampling import DensityGrid, march_visible
 
     rng = np.random.default_rng(3)
-    raw = rng.normal(0.0, 3.0, (9, 9, 9)).astype(np.float32)
-    vox = (HI - LO) / 8
-    density = DensityGrid(raw, LO, float(vox[0]), shift=-2.0, unit=0.1)
-    occ = rng.random((8, 8, 8)) > 0.2
+    raw = rng.normal(0.0, 3.0, (cells + 1,) * 3).astype(np.float32)
+    vox = (HI - LO) / cells
+    density = DensityGrid(raw, LO, float(vox[0]), shift=-2.0 if cells == 8 else 1.0, unit=0.1 if cells == 8 else 0.02)
+    occ = rng.random((8, 8, 8)) > 0.2 if cells == 8 else sparse_occupancy((cells,) * 3, 30, seed=9)
+    if cells > 8:
+        from voxfuse.rendering.sampling import block_occupancy
+
+        assert 0.2 < block_occupancy(occ).mean() < 0.8
     rays = random_rays(300, seed=4)
     offsets = rng.random(300)
     threshold = 1e-3
-    fast = march_visible(rays, LO, HI, occ, 0.02, density, threshold, offsets=offsets)
+    fast, fast_alpha = march_visible(rays, LO, HI, occ, 0.02, density, threshold, offsets=offsets)
     every = march_rays_reference(rays, LO, HI, occ, 0.02, offsets=offsets)
     coords = (every.positions.double() - torch.tensor(LO)) / density.voxel_size
     sigma = torch.nn.functional.softplus(trilinear_reference(torch.from_numpy(raw).double()[..., None], coords)[:, 0] + density.shift) / density.unit
@@ -74,6 +80,49 @@ def test_visible_marching_matches_march_then_weight_mask():
     near_threshold = np.flatnonzero(((w - threshold).abs() < 1e-5).numpy())
     assert np.all(np.isin(differ, near_threshold)), f"{len(differ)} samples differ, not all near the threshold"
     assert len(differ) <= max(2, 0.01 * len(ref_idx))
+    # The returned opacities are those of the reference lattice points.
+    alpha = -torch.expm1(-sigma * every.deltas.double())
+    np.testing.assert_allclose(fast_alpha.numpy(), alpha.numpy()[fast_idx], rtol=1e-4, atol=1e-6)
+
+
+def sparse_occupancy(shape, n_clusters, seed):
+    """Mostly empty cells with a few small occupied clusters, so whole blocks are empty."""
+    rng = np.random.default_rng(seed)
+    occ = np.zeros(shape, bool)
+    for _ in range(n_clusters):
+        c = rng.integers(0, np.array(shape) - 3)
+        occ[c[0] : c[0] + 3, c[1] : c[1] + 2, c[2] : c[2] + 3] = True
+    return occ
+
+
+def test_block_occupancy_is_any_over_each_block():
+    from voxfuse.rendering.sampling import BLOCK, block_occupancy
+
+    occ = sparse_occupancy((37, 29, 41), 6, seed=5)
+    out = block_occupancy(occ)
+    padded = np.zeros(tuple(-(-g // BLOCK) * BLOCK for g in occ.shape), bool)
+    padded[: occ.shape[0], : occ.shape[1], : occ.shape[2]] = occ
+    shape = tuple(n // BLOCK for n in padded.shape)
+    expected = padded.reshape(shape[0], BLOCK, shape[1], BLOCK, shape[2], BLOCK).any(axis=(1, 3, 5))
+    assert 0 < expected.sum() < expected.size  # some blocks empty, some not
+    assert np.array_equal(out, expected)
+
+
+def test_empty_blocks_are_skipped_without_losing_samples():
+    """A grid large enough for empty 8^3 blocks: the skipping marcher keeps exactly the samples of
+    stepping through every lattice point (the reference), for many random rays and offsets."""
+    from voxfuse.rendering.sampling import block_occupancy
+
+    rays = random_rays(4000, seed=6)
+    occ = sparse_occupancy((70, 50, 60), 40, seed=7)
+    blocks = block_occupancy(occ)
+    assert 0.2 < blocks.mean() < 0.8  # empty and occupied blocks both crossed
+    offsets = np.random.default_rng(8).random(4000)
+    fast = march_rays(rays, LO, HI, occ, 0.011, 0.05, 100.0, offsets)
+    ref = march_rays_reference(rays, LO, HI, occ, 0.011, 0.05, 100.0, offsets)
+    assert len(ref) > 1000 and len(torch.unique(ref.ray_ids)) > 200
+    assert torch.equal(fast.ray_ids, ref.ray_ids)
+    torch.testing.assert_close(fast.t, ref.t)
 
 
 def lattice_index(samples, lattice, tol: float) -> np.ndarray:

@@ -18,6 +18,7 @@ from .camera import view_rays
 from .errors import VoxfuseError
 from .fields.voxel_field import VoxelField
 from .rendering.render import RenderSettings, render_chunked
+from .rendering.sampling import block_occupancy
 from .io import load_capture
 from .types import Capture, Rays, RenderOutput
 from .training.checkpoint import load_checkpoint
@@ -57,13 +58,24 @@ def border_colour(images: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FittedScene:
+    """A field with its background, occupancy and render settings. ``occupancy`` is replaced,
+    never changed in place (its empty-space blocks are cached per array object)."""
+
     field: VoxelField
     background: Background
     occupancy: np.ndarray
     settings: RenderSettings
+    _blocks: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def blocks(self) -> np.ndarray:
+        """:func:`~voxfuse.rendering.sampling.block_occupancy` of the current ``occupancy``."""
+        if self._blocks is None or self._blocks[0] is not self.occupancy:
+            self._blocks = (self.occupancy, block_occupancy(self.occupancy))
+        return self._blocks[1]
 
     def render_rays(self, rays: Rays) -> RenderOutput:
-        return render_chunked(self.field, rays, self.occupancy, self.background.rgb().detach(), self.settings)
+        return render_chunked(self.field, rays, self.occupancy, self.background.rgb().detach(), self.settings,
+                              blocks=self.blocks())
 
     def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None):
         """Render one camera: rgb ``[H, W, 3]``, z-depth ``[H, W]`` (of the visible surface,

@@ -6,9 +6,11 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..types import RenderOutput, Samples
+from . import kernels
 
 
 def composite_weights(sigma_delta: torch.Tensor, ray_ids: torch.Tensor, n_rays: int) -> torch.Tensor:
@@ -30,6 +32,18 @@ def composite_weights(sigma_delta: torch.Tensor, ray_ids: torch.Tensor, n_rays: 
     return (transmittance * -torch.expm1(-s)).to(sigma_delta.dtype)
 
 
+def weights_from_alphas(samples: Samples, alpha: torch.Tensor) -> torch.Tensor:
+    """:func:`composite_weights` from per-sample opacities ``alpha = 1 - exp(-s)`` (float32, one
+    running product per ray in numba; no gradient)."""
+    counts = np.bincount(samples.ray_ids.numpy(), minlength=samples.n_rays)
+    starts = np.zeros_like(counts)
+    np.cumsum(counts[:-1], out=starts[1:])
+    a = np.ascontiguousarray(alpha.numpy(), dtype=np.float32)
+    w = np.empty_like(a)
+    kernels.weights_from_alphas(a, counts, starts, w)
+    return torch.from_numpy(w)
+
+
 def composite(
     samples: Samples,
     sigma: torch.Tensor,
@@ -37,8 +51,13 @@ def composite(
     background: torch.Tensor | None = None,
 ) -> RenderOutput:
     """Composite per-sample ``sigma [n_samples]`` and ``rgb [n_samples, 3]`` into per-ray outputs."""
+    return accumulate(samples, composite_weights(sigma * samples.deltas, samples.ray_ids, samples.n_rays), rgb, background)
+
+
+def accumulate(samples: Samples, w: torch.Tensor, rgb: torch.Tensor, background: torch.Tensor | None = None) -> RenderOutput:
+    """Per-ray sums of given weights ``w [n_samples]``: colour ``sum w c (+ (1 - sum w) c_bg)``,
+    depth ``sum w t`` and opacity ``sum w``."""
     n = samples.n_rays
-    w = composite_weights(sigma * samples.deltas, samples.ray_ids, n)
     ids = samples.ray_ids
     opacity = torch.zeros(n, dtype=w.dtype).index_add(0, ids, w)
     depth = torch.zeros(n, dtype=w.dtype).index_add(0, ids, w * samples.t)

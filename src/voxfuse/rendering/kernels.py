@@ -56,6 +56,43 @@ def trilinear_forward(grid, coords, out):
             )
 
 
+@nb.njit(parallel=True, fastmath=True, **_JIT)
+def trilinear_linear_relu(grid, coords, weight_t, bias, row_term, rows, out, first3):
+    """Inference fusion of a lookup and a decoder's first layer: ``f = trilinear(grid, coords[n])``
+    (all C channels), ``first3[n] = f[:3]`` and ``out[n] = relu(weight_t^T f + bias + row_term[rows[n]])``
+    (``weight_t`` ``[C, W]``, ``row_term`` ``[n_rows, W]``, e.g. a per-ray direction term). No
+    gradient; the reference is the same lookup and ``torch.nn.Linear`` (tests compare them).
+    Samples go in blocks of 256 with one local accumulator row, which the compiler vectorises."""
+    nx, ny, nz, nc = grid.shape
+    width = out.shape[1]
+    n_samples = coords.shape[0]
+    for b in nb.prange((n_samples + 255) // 256):
+        acc = np.empty(width, np.float32)
+        for n in range(b * 256, min(n_samples, (b + 1) * 256)):
+            i, fx = _corner(coords[n, 0], nx)
+            j, fy = _corner(coords[n, 1], ny)
+            k, fz = _corner(coords[n, 2], nz)
+            gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+            w000, w001, w010, w011 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
+            w100, w101, w110, w111 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+            row = rows[n]
+            for q in range(width):
+                acc[q] = bias[q] + row_term[row, q]
+            for c in range(nc):
+                f = np.float32(
+                    w000 * grid[i, j, k, c] + w001 * grid[i, j, k + 1, c]
+                    + w010 * grid[i, j + 1, k, c] + w011 * grid[i, j + 1, k + 1, c]
+                    + w100 * grid[i + 1, j, k, c] + w101 * grid[i + 1, j, k + 1, c]
+                    + w110 * grid[i + 1, j + 1, k, c] + w111 * grid[i + 1, j + 1, k + 1, c]
+                )
+                if c < 3:
+                    first3[n, c] = f
+                for q in range(width):
+                    acc[q] += f * weight_t[c, q]
+            for q in range(width):
+                out[n, q] = max(acc[q], np.float32(0.0))
+
+
 @nb.njit(**_JIT)
 def trilinear_backward(grad_out, coords, grad_grid, touched):
     """Scatter ``grad_out`` into the first ``grad_out.shape[1]`` channels of ``grad_grid`` with the
@@ -136,35 +173,59 @@ def _softplus(x):
     return x if x > 20.0 else np.log1p(np.exp(x))
 
 
-@nb.njit(**_JIT)
-def _density_at(raw, x, y, z, glo, gvox, shift, unit):
-    """``softplus(trilinear(raw, (p - glo) / gvox) + shift) / unit`` for one point."""
+@nb.njit(inline="always")
+def _density_at(raw, u, v, w, shift, inv_unit):
+    """``softplus(trilinear(raw, (u, v, w)) + shift) / unit`` at vertex coordinates ``(u, v, w)``."""
     nx, ny, nz = raw.shape
-    i, fx = _corner((x - glo[0]) / gvox, nx)
-    j, fy = _corner((y - glo[1]) / gvox, ny)
-    k, fz = _corner((z - glo[2]) / gvox, nz)
+    i, fx = _corner(u, nx)
+    j, fy = _corner(v, ny)
+    k, fz = _corner(w, nz)
     gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
-    v = (
+    val = (
         gx * (gy * (gz * raw[i, j, k] + fz * raw[i, j, k + 1]) + fy * (gz * raw[i, j + 1, k] + fz * raw[i, j + 1, k + 1]))
         + fx * (gy * (gz * raw[i + 1, j, k] + fz * raw[i + 1, j, k + 1]) + fy * (gz * raw[i + 1, j + 1, k] + fz * raw[i + 1, j + 1, k + 1]))
     )
-    return _softplus(v + shift) / unit
+    return _softplus(val + shift) * inv_unit
+
+
+@nb.njit(inline="always")
+def _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, block, near, step, offset):
+    """Lattice index to continue from when sample ``m`` lies in an empty block of ``block^3`` cells
+    (:func:`voxfuse.rendering.sampling.block_occupancy`; the one holding cell ``(ci, cj, ck)``): the last sample at or before the ray's exit from that block, and at least
+    ``m + 1``. Every sample skipped lies a whole step before the exit, so inside the empty block."""
+    t_exit = 1e30
+    o = (ox, oy, oz)
+    d = (dx, dy, dz)
+    b = (ci // block, cj // block, ck // block)
+    for a in range(3):
+        if d[a] > 1e-12:
+            t_exit = min(t_exit, (lo[a] + (b[a] + 1) * block * cell[a] - o[a]) / d[a])
+        elif d[a] < -1e-12:
+            t_exit = min(t_exit, (lo[a] + b[a] * block * cell[a] - o[a]) / d[a])
+    return max(m + 1, int(np.floor((t_exit - near) / step - offset)))
 
 
 @nb.njit(**_JIT)
-def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far,
-                       raw, glo, gvox, shift, unit, threshold, out_t, write, base):
+def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far,
+                       raw, glo, gvox, shift, unit, threshold, out_t, out_alpha):
     """Like :func:`_march_one`, keeping only samples whose compositing weight
-    ``w = T (1 - exp(-sigma step))`` reaches ``threshold``, and stopping once ``T < threshold``
-    (after which no weight can reach it)."""
-    ox, oy, oz = origins[r, 0], origins[r, 1], origins[r, 2]
-    dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+    ``w = T alpha``, ``alpha = 1 - exp(-sigma step)``, reaches ``threshold`` (their t and alpha are
+    written), and stopping once ``T < threshold`` (after which no weight can reach it). ``T`` counts
+    every sample in an occupied cell, kept or not."""
+    ox, oy, oz = np.float64(origins[r, 0]), np.float64(origins[r, 1]), np.float64(origins[r, 2])
+    dx, dy, dz = np.float64(dirs[r, 0]), np.float64(dirs[r, 1]), np.float64(dirs[r, 2])
     t0, t1 = _ray_box(ox, oy, oz, dx, dy, dz, lo, hi)
     t0 = max(t0, near)
     t1 = min(t1, far)
     if t1 <= t0:
         return 0
     gx, gy, gz = occ.shape
+    # Occupancy-cell and density-vertex coordinates are affine in t: a + t b.
+    ax, ay, az = (ox - lo[0]) / cell[0], (oy - lo[1]) / cell[1], (oz - lo[2]) / cell[2]
+    bx, by, bz = dx / cell[0], dy / cell[1], dz / cell[2]
+    a2x, a2y, a2z = (ox - glo[0]) / gvox, (oy - glo[1]) / gvox, (oz - glo[2]) / gvox
+    b2x, b2y, b2z = dx / gvox, dy / gvox, dz / gvox
+    inv_unit = 1.0 / unit
     count = 0
     trans = 1.0
     m = int(np.ceil((t0 - near) / step - offsets[r]))
@@ -173,29 +234,53 @@ def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near,
         if t > t1:
             break
         if t >= t0:
-            px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
-            ci = min(max(int((px - lo[0]) / cell[0]), 0), gx - 1)
-            cj = min(max(int((py - lo[1]) / cell[1]), 0), gy - 1)
-            ck = min(max(int((pz - lo[2]) / cell[2]), 0), gz - 1)
+            ci = min(max(int(ax + t * bx), 0), gx - 1)
+            cj = min(max(int(ay + t * by), 0), gy - 1)
+            ck = min(max(int(az + t * bz), 0), gz - 1)
+            if not blocks[ci // block, cj // block, ck // block]:
+                m = _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, block, near, step, offsets[r])
+                continue
             if occ[ci, cj, ck]:
-                keep_alpha = 1.0 - np.exp(-_density_at(raw, px, py, pz, glo, gvox, shift, unit) * step)
-                if trans * keep_alpha >= threshold:
-                    if write:
-                        out_t[base + count] = t
+                sigma = _density_at(raw, a2x + t * b2x, a2y + t * b2y, a2z + t * b2z, shift, inv_unit)
+                alpha = 1.0 - np.exp(-sigma * step)
+                if trans * alpha >= threshold:
+                    out_t[count] = t
+                    out_alpha[count] = alpha
                     count += 1
-                trans *= 1.0 - keep_alpha
+                trans *= 1.0 - alpha
         m += 1
     return count
 
 
 @nb.njit(parallel=True, **_JIT)
-def march_visible(origins, dirs, offsets, lo, hi, occ, cell, step, near, far,
-                  raw, glo, gvox, shift, unit, threshold, buffer, counts):
-    """One pass: ray ``r`` writes its kept sample distances to ``buffer[r, :counts[r]]``
-    (``buffer`` is ``[n_rays, max samples per ray]``); :func:`pack_rows` then packs them."""
+def march_visible(origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far,
+                  raw, glo, gvox, shift, unit, threshold, buffer_t, buffer_alpha, counts):
+    """One pass: ray ``r`` writes its kept samples' distances and opacities to
+    ``buffer_t[r, :counts[r]]`` and ``buffer_alpha[r, :counts[r]]`` (``[n_rays, max samples per
+    ray]``); :func:`pack_rows` then packs them."""
     for r in nb.prange(origins.shape[0]):
-        counts[r] = _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far,
-                                       raw, glo, gvox, shift, unit, threshold, buffer[r], True, 0)
+        counts[r] = _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far,
+                                       raw, glo, gvox, shift, unit, threshold, buffer_t[r], buffer_alpha[r])
+
+
+@nb.njit(parallel=True, **_JIT)
+def sample_positions(origins, dirs, t, counts, starts, out):
+    """``out[i] = origins[r] + t[i] dirs[r]`` for the packed samples ``starts[r] : starts[r] + counts[r]`` of ray ``r``."""
+    for r in nb.prange(origins.shape[0]):
+        for i in range(starts[r], starts[r] + counts[r]):
+            for a in range(3):
+                out[i, a] = origins[r, a] + t[i] * dirs[r, a]
+
+
+@nb.njit(parallel=True, **_JIT)
+def weights_from_alphas(alpha, counts, starts, out):
+    """``out[i] = alpha_i prod_{j < i} (1 - alpha_j)`` over the packed samples of each ray (rays
+    ``r`` own ``starts[r] : starts[r] + counts[r]``). Example: alphas (0.5, 0.5) -> (0.5, 0.25)."""
+    for r in nb.prange(counts.shape[0]):
+        trans = 1.0
+        for i in range(starts[r], starts[r] + counts[r]):
+            out[i] = trans * alpha[i]
+            trans *= 1.0 - alpha[i]
 
 
 @nb.njit(parallel=True, **_JIT)
@@ -207,10 +292,11 @@ def pack_rows(buffer, counts, starts, out):
 
 
 @nb.njit(**_JIT)
-def _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, out_t, write, base):
-    """March ray ``r``; count samples (write=False) or store their t from index ``base``."""
-    ox, oy, oz = origins[r, 0], origins[r, 1], origins[r, 2]
-    dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+def _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, out_t, write, base):
+    """March ray ``r``; count samples (write=False) or store their t from index ``base``. Empty
+    blocks (``blocks[b]`` False) are crossed in one step."""
+    ox, oy, oz = np.float64(origins[r, 0]), np.float64(origins[r, 1]), np.float64(origins[r, 2])
+    dx, dy, dz = np.float64(dirs[r, 0]), np.float64(dirs[r, 1]), np.float64(dirs[r, 2])
     t0, t1 = _ray_box(ox, oy, oz, dx, dy, dz, lo, hi)
     t0 = max(t0, near)
     t1 = min(t1, far)
@@ -218,6 +304,8 @@ def _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, ou
     if t1 <= t0:
         return 0
     gx, gy, gz = occ.shape
+    ax, ay, az = (ox - lo[0]) / cell[0], (oy - lo[1]) / cell[1], (oz - lo[2]) / cell[2]  # cell coordinates a + t b
+    bx, by, bz = dx / cell[0], dy / cell[1], dz / cell[2]
     # Samples sit on a per-ray lattice t = near + (m + offset) * step, so neighbouring rays agree.
     m = int(np.ceil((t0 - near) / step - offsets[r]))
     while True:
@@ -225,12 +313,12 @@ def _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, ou
         if t > t1:
             break
         if t >= t0:
-            ci = int((ox + t * dx - lo[0]) / cell[0])
-            cj = int((oy + t * dy - lo[1]) / cell[1])
-            ck = int((oz + t * dz - lo[2]) / cell[2])
-            ci = min(max(ci, 0), gx - 1)
-            cj = min(max(cj, 0), gy - 1)
-            ck = min(max(ck, 0), gz - 1)
+            ci = min(max(int(ax + t * bx), 0), gx - 1)
+            cj = min(max(int(ay + t * by), 0), gy - 1)
+            ck = min(max(int(az + t * bz), 0), gz - 1)
+            if not blocks[ci // block, cj // block, ck // block]:
+                m = _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, block, near, step, offsets[r])
+                continue
             if occ[ci, cj, ck]:
                 if write:
                     out_t[base + count] = t
@@ -240,16 +328,16 @@ def _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, ou
 
 
 @nb.njit(parallel=True, **_JIT)
-def march_count(origins, dirs, offsets, lo, hi, occ, cell, step, near, far, counts):
+def march_count(origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, counts):
     dummy = np.empty(0, np.float32)
     for r in nb.prange(origins.shape[0]):
-        counts[r] = _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, dummy, False, 0)
+        counts[r] = _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, dummy, False, 0)
 
 
 @nb.njit(parallel=True, **_JIT)
-def march_fill(origins, dirs, offsets, lo, hi, occ, cell, step, near, far, starts, out_t):
+def march_fill(origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, starts, out_t):
     for r in nb.prange(origins.shape[0]):
-        _march_one(r, origins, dirs, offsets, lo, hi, occ, cell, step, near, far, out_t, True, starts[r])
+        _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, out_t, True, starts[r])
 
 
 @nb.njit(parallel=True, **_JIT)

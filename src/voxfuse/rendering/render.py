@@ -6,6 +6,13 @@ density alone, without gradients, keeping samples whose weight reaches ``weight_
 ending rays once transmittance is spent (one fused kernel, :func:`march_visible`); (2) evaluate
 density and colour on the kept samples, with gradients, for the final composite. With a threshold
 of 0 every sample in an occupied cell is kept.
+
+Without gradients (:func:`render_chunked`: evaluation, rendering, the viewer) the second pass
+takes the opacities the first computed instead of evaluating density again; the weights are
+recomputed over the kept samples alone, as in training. (Reusing the first pass's weights, whose
+transmittance counts the dropped samples too, was tried: it scored 0.02 dB lower on lego's
+validation views at a threshold of 1e-3 and 1.7 dB lower at 1e-2, since the fields are trained
+with the kept-sample composite.)
 """
 
 from __future__ import annotations
@@ -17,8 +24,8 @@ import numpy as np
 import torch
 
 from ..types import Rays, RenderOutput
-from .compositing import composite
-from .sampling import DensityGrid, march_rays, march_visible
+from .compositing import accumulate, composite, weights_from_alphas
+from .sampling import DensityGrid, block_occupancy, march_rays, march_visible
 
 
 class RadianceField(Protocol):
@@ -49,13 +56,16 @@ def render_rays(
     background: torch.Tensor | None,
     settings: RenderSettings = RenderSettings(),
     offsets: np.ndarray | None = None,
+    blocks: np.ndarray | None = None,
 ) -> RenderOutput:
-    """Volume-render ``rays`` (see module doc). ``offsets`` jitter the sample lattice per ray."""
+    """Volume-render ``rays`` (see module doc). ``offsets`` jitter the sample lattice per ray;
+    ``blocks`` is the occupancy's :func:`~voxfuse.rendering.sampling.block_occupancy` (computed when
+    not given)."""
     if settings.weight_threshold > 0:
-        samples = march_visible(rays, field.lo, field.hi, occupancy, field.step, field.density_grid(),
-                                settings.weight_threshold, settings.near, settings.far, offsets)
+        samples, _ = march_visible(rays, field.lo, field.hi, occupancy, field.step, field.density_grid(),
+                                   settings.weight_threshold, settings.near, settings.far, offsets, blocks)
     else:
-        samples = march_rays(rays, field.lo, field.hi, occupancy, field.step, settings.near, settings.far, offsets)
+        samples = march_rays(rays, field.lo, field.hi, occupancy, field.step, settings.near, settings.far, offsets, blocks)
     sigma = field.sigma(samples.positions)
     rgb = field.rgb(samples.positions, rays.dirs, samples.ray_ids)
     return composite(samples, sigma, rgb, background)
@@ -68,12 +78,22 @@ def render_chunked(
     background: torch.Tensor | None,
     settings: RenderSettings = RenderSettings(),
     chunk: int = 16384,
+    blocks: np.ndarray | None = None,
 ) -> RenderOutput:
-    """:func:`render_rays` without gradients, in chunks of rays to bound memory."""
+    """:func:`render_rays` without gradients, in chunks of rays to bound memory, reusing the
+    sampler's opacities (see the module doc)."""
     outs = []
+    blocks = block_occupancy(occupancy) if blocks is None else blocks
     with torch.no_grad():
         for s in range(0, len(rays), chunk):
-            outs.append(render_rays(field, rays[s : s + chunk], occupancy, background, settings))
+            part = rays[s : s + chunk]
+            if settings.weight_threshold > 0:
+                samples, alpha = march_visible(part, field.lo, field.hi, occupancy, field.step, field.density_grid(),
+                                               settings.weight_threshold, settings.near, settings.far, blocks=blocks)
+                rgb = field.rgb(samples.positions, part.dirs, samples.ray_ids)
+                outs.append(accumulate(samples, weights_from_alphas(samples, alpha), rgb, background))
+            else:
+                outs.append(render_rays(field, part, occupancy, background, settings, blocks=blocks))
     return RenderOutput(
         rgb=torch.cat([o.rgb for o in outs]),
         depth=torch.cat([o.depth for o in outs]),

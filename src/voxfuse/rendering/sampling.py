@@ -3,10 +3,13 @@
 Samples lie on the lattice ``t_m = near + (m + offset) * step`` (one offset per ray, random in
 training to avoid banding, 0.5 at evaluation); a sample is kept when ``t_m`` is inside the box,
 inside ``[near, far]`` and its cell is occupied. Each sample stands for an interval ``delta = step``.
+The marchers cross empty blocks of ``BLOCK^3`` cells in one step (the same samples as stepping
+through them; tests compare against :func:`march_rays_reference`).
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +17,8 @@ import torch
 
 from ..types import Rays, Samples
 from . import kernels
+
+BLOCK = 16  # cells per axis of the empty-space blocks the marchers skip in one step (fastest of 4, 8, 16 on lego)
 
 
 def _f32(a) -> np.ndarray:
@@ -32,19 +37,54 @@ class DensityGrid:
     unit: float
 
 
-def _march_args(rays, lo, hi, occupancy, step, near, far, offsets) -> tuple:
+class _Scratch(threading.local):
+    """Per-thread float32 rows reused across calls. A fresh ``[n_rays, max samples per ray]`` array
+    costs a page fault per 4 KB at first touch: measured on lego at 400x400, that took longer than
+    the march itself (290 ms against 105 ms for the 10 chunks of one view)."""
+
+    def __init__(self):
+        self.flat = np.empty(0, np.float32)
+
+    def rows(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """Two ``[n, m]`` arrays (contents undefined), valid until the next call in this thread."""
+        if self.flat.size < 2 * n * m:
+            self.flat = np.empty(2 * n * m, np.float32)
+        return self.flat[: n * m].reshape(n, m), self.flat[n * m : 2 * n * m].reshape(n, m)
+
+
+_scratch = _Scratch()
+
+
+def block_occupancy(occupancy: np.ndarray) -> np.ndarray:
+    """``blocks[b] = any(occupancy[cells of block b])`` over cubes of ``BLOCK`` cells per axis (the
+    last ones partial): ``[ceil(X / BLOCK), ceil(Y / BLOCK), ceil(Z / BLOCK)]``, what the marchers
+    skip. About 2 ms for lego's 2.1 M cells; pass it to several marches over one occupancy."""
+    blocks = np.asarray(occupancy, np.bool_)
+    for axis in range(3):
+        blocks = np.logical_or.reduceat(blocks, np.arange(0, blocks.shape[axis], BLOCK), axis=axis)
+    return np.ascontiguousarray(blocks)
+
+
+def _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks) -> tuple:
     origins = _f32(rays.origins.detach().numpy())
     n = origins.shape[0]
     offs = np.full(n, 0.5, np.float32) if offsets is None else _f32(offsets)
     cell = _f32((np.asarray(hi) - np.asarray(lo)) / np.array(occupancy.shape))
     occ = np.ascontiguousarray(occupancy, dtype=np.bool_)
-    return (origins, _f32(rays.dirs.detach().numpy()), offs, _f32(lo), _f32(hi), occ, cell,
+    blocks = block_occupancy(occ) if blocks is None else blocks
+    return (origins, _f32(rays.dirs.detach().numpy()), offs, _f32(lo), _f32(hi), occ, blocks, BLOCK, cell,
             np.float32(step), np.float32(near), np.float32(far))
 
 
-def _packed(rays: Rays, t: np.ndarray, counts: np.ndarray, step: float) -> Samples:
+def _packed(rays: Rays, t: np.ndarray, counts: np.ndarray, starts: np.ndarray, step: float) -> Samples:
+    """Samples from per-ray counts; positions in numba unless they need a gradient (pose refinement)."""
     ray_ids = torch.from_numpy(np.repeat(np.arange(len(counts)), counts))
-    return _make_samples(rays, torch.from_numpy(t), ray_ids, step)
+    if torch.is_grad_enabled() and (rays.origins.requires_grad or rays.dirs.requires_grad):
+        return _make_samples(rays, torch.from_numpy(t), ray_ids, step)
+    positions = np.empty((len(t), 3), np.float32)
+    kernels.sample_positions(_f32(rays.origins.detach().numpy()), _f32(rays.dirs.detach().numpy()), t, counts, starts, positions)
+    t = torch.from_numpy(t)
+    return Samples(torch.from_numpy(positions), t, torch.full_like(t, step), ray_ids, len(rays))
 
 
 def march_rays(
@@ -56,16 +96,18 @@ def march_rays(
     near: float = 0.0,
     far: float = 1e10,
     offsets: np.ndarray | None = None,
+    blocks: np.ndarray | None = None,
 ) -> Samples:
-    """Fast sampler (numba). ``occupancy`` is a bool ``[Gx, Gy, Gz]`` grid of cells over [lo, hi]."""
-    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets)
+    """Fast sampler (numba). ``occupancy`` is a bool ``[Gx, Gy, Gz]`` grid of cells over [lo, hi];
+    ``blocks`` its :func:`block_occupancy` (computed when not given)."""
+    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks)
     counts = np.empty(len(rays), np.int64)
     kernels.march_count(*args, counts)
     starts = np.zeros(len(rays), np.int64)
     np.cumsum(counts[:-1], out=starts[1:])
     t = np.empty(int(counts.sum()), np.float32)
     kernels.march_fill(*args, starts, t)
-    return _packed(rays, t, counts, step)
+    return _packed(rays, t, counts, starts, step)
 
 
 def march_visible(
@@ -79,25 +121,30 @@ def march_visible(
     near: float = 0.0,
     far: float = 1e10,
     offsets: np.ndarray | None = None,
-) -> Samples:
+    blocks: np.ndarray | None = None,
+) -> tuple[Samples, torch.Tensor]:
     """:func:`march_rays`, keeping only samples whose compositing weight under ``density`` reaches
     ``weight_threshold``, and ending each ray once its transmittance falls below it (one fused
     kernel; equals :func:`march_rays` followed by :func:`~voxfuse.rendering.compositing.composite_weights`
-    and a weight mask, up to rounding at the threshold)."""
-    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets)
+    and a weight mask, up to rounding at the threshold). Returns the samples and their opacities
+    ``alpha_i = 1 - exp(-sigma_i step)`` (float32)."""
+    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks)
     extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
     max_per_ray = int(np.ceil(np.linalg.norm(extent) / step)) + 2
-    buffer = np.empty((len(rays), max_per_ray), np.float32)
+    buffer_t, buffer_alpha = _scratch.rows(len(rays), max_per_ray)
     counts = np.empty(len(rays), np.int64)
     kernels.march_visible(
         *args, np.ascontiguousarray(density.raw, dtype=np.float32), np.asarray(density.lo, np.float64),
-        float(density.voxel_size), float(density.shift), float(density.unit), float(weight_threshold), buffer, counts,
+        float(density.voxel_size), float(density.shift), float(density.unit), float(weight_threshold),
+        buffer_t, buffer_alpha, counts,
     )
     starts = np.zeros(len(rays), np.int64)
     np.cumsum(counts[:-1], out=starts[1:])
     t = np.empty(int(counts.sum()), np.float32)
-    kernels.pack_rows(buffer, counts, starts, t)
-    return _packed(rays, t, counts, step)
+    alpha = np.empty_like(t)
+    kernels.pack_rows(buffer_t, counts, starts, t)
+    kernels.pack_rows(buffer_alpha, counts, starts, alpha)
+    return _packed(rays, t, counts, starts, step), torch.from_numpy(alpha)
 
 
 def march_rays_reference(rays, lo, hi, occupancy, step, near=0.0, far=1e10, offsets=None) -> Samples:

@@ -1,0 +1,101 @@
+"""The no-gradient render path (evaluation, renders, the viewer) against its references: the fused
+lookup + first decoder layer against the lookup and ``nn.Linear``, the field's colour without
+gradients against the training path, weights from opacities against ``composite_weights``, and a
+rendered view against the training path's steps."""
+
+import numpy as np
+import torch
+
+from voxfuse.camera import look_at_pose, view_rays
+from voxfuse.fields.voxel_field import GridConfig, VoxelField
+from voxfuse.rendering import kernels
+from voxfuse.rendering.interp import trilinear_reference
+from voxfuse.rendering.compositing import composite
+from voxfuse.rendering.render import RenderSettings, render_chunked
+from voxfuse.rendering.sampling import march_visible
+
+
+def random_field(seed: int = 0, n_voxels: int = 30**3) -> VoxelField:
+    """A field with a blob of density, random features and a decoder with a non-zero last layer."""
+    gen = torch.Generator().manual_seed(seed)
+    field = VoxelField.create(GridConfig(), -np.ones(3), np.ones(3), n_voxels=n_voxels, seed=seed)
+    x, y, z = np.meshgrid(*(np.linspace(-1, 1, n) for n in field.shape), indexing="ij")
+    blob = 14.0 - 30.0 * (x**2 + (y / 0.8) ** 2 + (z / 0.6) ** 2)
+    field.density[..., 0] = torch.from_numpy(blob.astype(np.float32)) + 0.5 * torch.randn(field.shape, generator=gen)
+    field.features[:] = torch.randn(field.features.shape, generator=gen)
+    with torch.no_grad():
+        field.mlp.out.weight.normal_(0.0, 0.3, generator=gen)
+        field.mlp.feature_in.bias.normal_(0.0, 0.3, generator=gen)
+    return field
+
+
+def test_fused_first_layer_matches_lookup_then_linear():
+    gen = torch.Generator().manual_seed(1)
+    grid = torch.randn(7, 5, 6, 12, generator=gen)
+    coords = torch.rand(500, 3, generator=gen) * torch.tensor([7.5, 5.5, 6.5]) - 0.25  # some clamped
+    lin = torch.nn.Linear(12, 64)
+    row_term = torch.randn(40, 64, generator=gen)
+    rows = torch.randint(0, 40, (500,), generator=gen)
+    out, first3 = np.empty((500, 64), np.float32), np.empty((500, 3), np.float32)
+    kernels.trilinear_linear_relu(grid.numpy(), coords.numpy(), np.ascontiguousarray(lin.weight.detach().numpy().T),
+                                  lin.bias.detach().numpy(), row_term.numpy(), rows.numpy(), out, first3)
+    feat = trilinear_reference(grid, coords)
+    with torch.no_grad():
+        expected = torch.relu(lin(feat) + row_term[rows])
+    assert (expected == 0).any() and (expected > 0).any()  # the ReLU matters
+    torch.testing.assert_close(torch.from_numpy(out), expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(torch.from_numpy(first3), feat[:, :3], rtol=1e-5, atol=1e-6)
+
+
+def test_colour_without_gradients_matches_the_training_path():
+    field = random_field()
+    gen = torch.Generator().manual_seed(2)
+    positions = torch.rand(800, 3, generator=gen) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.randn(50, 3, generator=gen), dim=-1)
+    ray_ids = torch.randint(0, 50, (800,), generator=gen)
+    with torch.no_grad():
+        fast = field.rgb(positions, dirs, ray_ids)
+    reference = field.rgb(positions, dirs, ray_ids)  # grad enabled: lookup, then the decoder's forward
+    assert reference.requires_grad and not fast.requires_grad
+    torch.testing.assert_close(fast, reference.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_weights_from_alphas_match_composite_weights():
+    from voxfuse.rendering.compositing import composite_weights, weights_from_alphas
+    from voxfuse.types import Samples
+
+    gen = torch.Generator().manual_seed(3)
+    ray_ids = torch.sort(torch.randint(0, 30, (400,), generator=gen)).values  # some rays have none
+    s = torch.rand(400, generator=gen) * 2
+    samples = Samples(torch.zeros(400, 3), torch.zeros(400), torch.ones(400), ray_ids, 31)
+    expected = composite_weights(s.double(), ray_ids, 31)
+    got = weights_from_alphas(samples, -torch.expm1(-s))
+    torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_rendered_view_matches_the_training_path():
+    """The no-gradient render (opacities from the sampler, fused decoder, numba weights) equals the
+    training path's steps: density evaluated again on the kept samples, lookup and the decoder's
+    forward in torch, :func:`composite`."""
+    field = random_field()
+    occupancy = field.occupancy(1e-4)
+    background = torch.tensor([1.0, 1.0, 1.0])
+    pose = look_at_pose(np.array([0.3, -2.6, 0.8]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    rays = view_rays(np.array([70.0, 70.0, 24.0, 24.0]), pose, 48, 48)
+    fast = render_chunked(field, rays, occupancy, background, RenderSettings(weight_threshold=1e-3), chunk=700)
+    with torch.no_grad():
+        samples, _ = march_visible(rays, field.lo, field.hi, occupancy, field.step, field.density_grid(), 1e-3)
+        rgb = _torch_rgb(field, samples.positions, rays.dirs, samples.ray_ids)
+        reference = composite(samples, field.sigma(samples.positions), rgb, background)
+    assert (reference.opacity > 0.9).sum() > 100 and (reference.opacity < 0.1).sum() > 100  # object and background rays
+    for name in ("rgb", "depth", "opacity"):
+        torch.testing.assert_close(getattr(fast, name), getattr(reference, name), rtol=1e-4, atol=2e-5, msg=name)
+
+
+def _torch_rgb(field, positions, ray_dirs, ray_ids):
+    """The colour as the training path computes it (lookup, then the decoder's forward)."""
+    from voxfuse.encoders.positional import positional_encoding
+    from voxfuse.rendering.interp import trilinear
+
+    feat = trilinear(field.features, field._coords(positions))
+    return torch.sigmoid(feat[:, :3] + field.mlp(feat, positional_encoding(ray_dirs, field.cfg.dir_freqs), ray_ids))
