@@ -28,6 +28,7 @@ from ..encoders.positional import encoded_size, positional_encoding
 from ..rendering import kernels
 from ..rendering.interp import GradSink, trilinear
 from ..rendering.sampling import DensityGrid
+from ..rendering.scratch import scratch
 
 
 TAIL_CHUNK = 16384  # samples per piece of the decoder's later layers when rendering without gradients
@@ -178,7 +179,7 @@ class VoxelField:
         kernel (:func:`~voxfuse.rendering.kernels.trilinear_linear_relu`), then its other layers."""
         n, first = len(positions), self.mlp.feature_in
         coords = np.ascontiguousarray(self._coords(positions).numpy(), dtype=np.float32)
-        h = np.empty((n, first.out_features), np.float32)
+        h = scratch.get("decoder_first_layer", (n, first.out_features))  # consumed here, never returned
         base = np.empty((n, 3), np.float32)
         kernels.trilinear_linear_relu(
             self.features.numpy(), coords, np.ascontiguousarray(first.weight.detach().numpy().T), first.bias.detach().numpy(),

@@ -189,24 +189,25 @@ def _density_at(raw, u, v, w, shift, inv_unit):
 
 
 @nb.njit(inline="always")
-def _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, block, near, step, offset):
-    """Lattice index to continue from when sample ``m`` lies in an empty block of ``block^3`` cells
-    (:func:`voxfuse.rendering.sampling.block_occupancy`; the one holding cell ``(ci, cj, ck)``): the last sample at or before the ray's exit from that block, and at least
+def _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, bshift, near, step, offset):
+    """Lattice index to continue from when sample ``m`` lies in an empty block of ``(2^bshift)^3``
+    cells (:func:`voxfuse.rendering.sampling.block_occupancy`; the block holding cell
+    ``(ci, cj, ck)``): the last sample at or before the ray's exit from that block, and at least
     ``m + 1``. Every sample skipped lies a whole step before the exit, so inside the empty block."""
     t_exit = 1e30
     o = (ox, oy, oz)
     d = (dx, dy, dz)
-    b = (ci // block, cj // block, ck // block)
+    b = (ci >> bshift, cj >> bshift, ck >> bshift)
     for a in range(3):
         if d[a] > 1e-12:
-            t_exit = min(t_exit, (lo[a] + (b[a] + 1) * block * cell[a] - o[a]) / d[a])
+            t_exit = min(t_exit, (lo[a] + ((b[a] + 1) << bshift) * cell[a] - o[a]) / d[a])
         elif d[a] < -1e-12:
-            t_exit = min(t_exit, (lo[a] + b[a] * block * cell[a] - o[a]) / d[a])
+            t_exit = min(t_exit, (lo[a] + (b[a] << bshift) * cell[a] - o[a]) / d[a])
     return max(m + 1, int(np.floor((t_exit - near) / step - offset)))
 
 
 @nb.njit(**_JIT)
-def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far,
+def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far,
                        raw, glo, gvox, shift, unit, threshold, out_t, out_alpha):
     """Like :func:`_march_one`, keeping only samples whose compositing weight
     ``w = T alpha``, ``alpha = 1 - exp(-sigma step)``, reaches ``threshold`` (their t and alpha are
@@ -237,8 +238,8 @@ def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, ce
             ci = min(max(int(ax + t * bx), 0), gx - 1)
             cj = min(max(int(ay + t * by), 0), gy - 1)
             ck = min(max(int(az + t * bz), 0), gz - 1)
-            if not blocks[ci // block, cj // block, ck // block]:
-                m = _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, block, near, step, offsets[r])
+            if not blocks[ci >> bshift, cj >> bshift, ck >> bshift]:
+                m = _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, bshift, near, step, offsets[r])
                 continue
             if occ[ci, cj, ck]:
                 sigma = _density_at(raw, a2x + t * b2x, a2y + t * b2y, a2z + t * b2z, shift, inv_unit)
@@ -253,13 +254,13 @@ def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, ce
 
 
 @nb.njit(parallel=True, **_JIT)
-def march_visible(origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far,
+def march_visible(origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far,
                   raw, glo, gvox, shift, unit, threshold, buffer_t, buffer_alpha, counts):
     """One pass: ray ``r`` writes its kept samples' distances and opacities to
     ``buffer_t[r, :counts[r]]`` and ``buffer_alpha[r, :counts[r]]`` (``[n_rays, max samples per
     ray]``); :func:`pack_rows` then packs them."""
     for r in nb.prange(origins.shape[0]):
-        counts[r] = _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far,
+        counts[r] = _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far,
                                        raw, glo, gvox, shift, unit, threshold, buffer_t[r], buffer_alpha[r])
 
 
@@ -292,7 +293,7 @@ def pack_rows(buffer, counts, starts, out):
 
 
 @nb.njit(**_JIT)
-def _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, out_t, write, base):
+def _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far, out_t, write, base):
     """March ray ``r``; count samples (write=False) or store their t from index ``base``. Empty
     blocks (``blocks[b]`` False) are crossed in one step."""
     ox, oy, oz = np.float64(origins[r, 0]), np.float64(origins[r, 1]), np.float64(origins[r, 2])
@@ -316,8 +317,8 @@ def _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step
             ci = min(max(int(ax + t * bx), 0), gx - 1)
             cj = min(max(int(ay + t * by), 0), gy - 1)
             ck = min(max(int(az + t * bz), 0), gz - 1)
-            if not blocks[ci // block, cj // block, ck // block]:
-                m = _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, block, near, step, offsets[r])
+            if not blocks[ci >> bshift, cj >> bshift, ck >> bshift]:
+                m = _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, bshift, near, step, offsets[r])
                 continue
             if occ[ci, cj, ck]:
                 if write:
@@ -328,16 +329,16 @@ def _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step
 
 
 @nb.njit(parallel=True, **_JIT)
-def march_count(origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, counts):
+def march_count(origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far, counts):
     dummy = np.empty(0, np.float32)
     for r in nb.prange(origins.shape[0]):
-        counts[r] = _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, dummy, False, 0)
+        counts[r] = _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far, dummy, False, 0)
 
 
 @nb.njit(parallel=True, **_JIT)
-def march_fill(origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, starts, out_t):
+def march_fill(origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far, starts, out_t):
     for r in nb.prange(origins.shape[0]):
-        _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, block, cell, step, near, far, out_t, True, starts[r])
+        _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far, out_t, True, starts[r])
 
 
 @nb.njit(parallel=True, **_JIT)

@@ -9,7 +9,6 @@ through them; tests compare against :func:`march_rays_reference`).
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,8 +16,10 @@ import torch
 
 from ..types import Rays, Samples
 from . import kernels
+from .scratch import scratch
 
-BLOCK = 16  # cells per axis of the empty-space blocks the marchers skip in one step (fastest of 4, 8, 16 on lego)
+BLOCK_SHIFT = 4  # empty-space blocks of 2^4 = 16 cells per axis are skipped in one step (fastest of 4, 8, 16 on lego)
+BLOCK = 1 << BLOCK_SHIFT
 
 
 def _f32(a) -> np.ndarray:
@@ -35,24 +36,6 @@ class DensityGrid:
     voxel_size: float
     shift: float
     unit: float
-
-
-class _Scratch(threading.local):
-    """Per-thread float32 rows reused across calls. A fresh ``[n_rays, max samples per ray]`` array
-    costs a page fault per 4 KB at first touch: measured on lego at 400x400, that took longer than
-    the march itself (290 ms against 105 ms for the 10 chunks of one view)."""
-
-    def __init__(self):
-        self.flat = np.empty(0, np.float32)
-
-    def rows(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-        """Two ``[n, m]`` arrays (contents undefined), valid until the next call in this thread."""
-        if self.flat.size < 2 * n * m:
-            self.flat = np.empty(2 * n * m, np.float32)
-        return self.flat[: n * m].reshape(n, m), self.flat[n * m : 2 * n * m].reshape(n, m)
-
-
-_scratch = _Scratch()
 
 
 def block_occupancy(occupancy: np.ndarray) -> np.ndarray:
@@ -72,7 +55,7 @@ def _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks) -> tu
     cell = _f32((np.asarray(hi) - np.asarray(lo)) / np.array(occupancy.shape))
     occ = np.ascontiguousarray(occupancy, dtype=np.bool_)
     blocks = block_occupancy(occ) if blocks is None else blocks
-    return (origins, _f32(rays.dirs.detach().numpy()), offs, _f32(lo), _f32(hi), occ, blocks, BLOCK, cell,
+    return (origins, _f32(rays.dirs.detach().numpy()), offs, _f32(lo), _f32(hi), occ, blocks, BLOCK_SHIFT, cell,
             np.float32(step), np.float32(near), np.float32(far))
 
 
@@ -131,7 +114,8 @@ def march_visible(
     args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks)
     extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
     max_per_ray = int(np.ceil(np.linalg.norm(extent) / step)) + 2
-    buffer_t, buffer_alpha = _scratch.rows(len(rays), max_per_ray)
+    buffer_t = scratch.get("march_t", (len(rays), max_per_ray))
+    buffer_alpha = scratch.get("march_alpha", (len(rays), max_per_ray))
     counts = np.empty(len(rays), np.int64)
     kernels.march_visible(
         *args, np.ascontiguousarray(density.raw, dtype=np.float32), np.asarray(density.lo, np.float64),
