@@ -7,10 +7,13 @@ low walls with a table, two chairs and a sofa from :mod:`voxfuse.sim.furniture`)
 
 Per scene, four captures by ``voxfuse simulate`` (``--views`` views at 128x128, handheld trajectory,
 Kinect depth noise, seed 0, ``--clean-test``: every 8th frame is held out and rendered without
-occluders or distractor and with fixed lighting): clean; ``--occluders K``; ``--lighting varying``;
-``--distractor``. Each is fitted with ``voxfuse train --masks off --iters N`` (a depth camera gives no
-silhouettes; an iteration budget, so the figures do not depend on the machine's load) without and
-with the robust measures: ``--robust`` (per-frame appearance + trimmed loss 0.2), and the measure
+occluders or distractor and with fixed lighting): clean; ``--occluders 3`` (three boxes in front of
+the camera, drawn anew for every frame: transient occluders, about 10 % of a frame; the simulator's
+``--static-occluders`` are the same in every view, so to a static fit they are scene, and are not
+a variant here); ``--lighting varying``; ``--distractor``. Each is fitted with ``voxfuse train
+--masks off --iters N`` (a depth camera gives no silhouettes; an iteration budget, so the figures
+do not depend on the machine's load) without and with the robust measures: ``--robust``
+(per-frame appearance + trimmed loss, at most 0.2 of a batch; training/robust.py), and the measure
 meant for the variant alone (``--appearance`` for lighting, ``--robust-trim 0.2`` for occluders and
 the distractor). Scores: test PSNR on the clean held-out views (``voxfuse eval``) and F-score at
 1 % of the diagonal against the ground-truth mesh (``voxfuse eval-geometry``), with the drop against
@@ -35,7 +38,7 @@ sys.path.insert(0, str(REPO / "src"))
 from voxfuse.sim.furniture import box_lattice, make_furniture, rotation_y  # noqa: E402
 from voxfuse.sim.meshes import ColoredMesh  # noqa: E402
 
-VARIANTS = {"clean": [], "occluders": ["--occluders", "8"], "lighting": ["--lighting", "varying"],
+VARIANTS = {"clean": [], "occluders": ["--occluders", "3"], "lighting": ["--lighting", "varying"],
             "distractor": ["--distractor"]}
 #: The fits of each capture: name -> `voxfuse train` options.
 MEASURES = {"none": [], "robust": ["--robust"], "appearance": ["--appearance"], "trim": ["--robust-trim", "0.2"]}

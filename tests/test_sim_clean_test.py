@@ -35,8 +35,8 @@ def frames(out, idx):
     return out.capture.images[idx], out.capture.depths[idx], out.masks[idx], out.normals[idx]
 
 
-@pytest.mark.parametrize("variant", [dict(occluders=6), dict(lighting="varying"), dict(distractor=True)],
-                         ids=["occluders", "lighting", "distractor"])
+@pytest.mark.parametrize("variant", [dict(occluders=3), dict(static_occluders=6), dict(lighting="varying"), dict(distractor=True)],
+                         ids=["occluders", "static_occluders", "lighting", "distractor"])
 def test_test_frames_equal_the_clean_capture_and_training_frames_keep_the_variant(mesh, clean, variant):
     cfg = dataclasses.replace(BASE, **variant)
     plain = simulate(mesh, cfg)
@@ -53,7 +53,8 @@ def test_test_frames_equal_the_clean_capture_and_training_frames_keep_the_varian
 
 
 def test_clean_config_removes_only_the_variants():
-    cfg = dataclasses.replace(BASE, occluders=3, lighting="varying", distractor=True, clean_test=True, depth_dropout=0.2)
+    cfg = dataclasses.replace(BASE, occluders=3, static_occluders=2, lighting="varying", distractor=True, clean_test=True,
+                              depth_dropout=0.2)
     assert clean_config(cfg) == dataclasses.replace(BASE, depth_dropout=0.2)
 
 

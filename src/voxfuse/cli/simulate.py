@@ -31,7 +31,11 @@ def add_sim_options(p) -> None:
     p.add_argument("--imu-noise", choices=["none", "euroc"], default=d.imu_noise, help="euroc: ADIS16448 densities")
     p.add_argument("--lighting", choices=["fixed", "varying"], default=d.lighting)
     p.add_argument("--occluders", type=options.count(0, 1000), default=d.occluders, metavar="K",
-                   help="random boxes between camera and object")
+                   help="K boxes in front of the camera, placed anew in every frame (transient, like a hand or a "
+                   "person passing)")
+    p.add_argument("--static-occluders", type=options.count(0, 1000), default=d.static_occluders, metavar="K",
+                   help="K random boxes fixed in the scene between the cameras and the object (the same in every "
+                   "view: to a static fit they are scene)")
     p.add_argument("--distractor", action="store_true", help="add a sphere moving around the object")
     p.add_argument("--clean-test", action="store_true",
                    help="render the test frames (every 8th) without occluders or distractor and with fixed lighting, "
@@ -52,7 +56,8 @@ def sim_config(args) -> SimConfig:
     cfg = dataclasses.replace(
         SimConfig(), views=args.views, width=args.size, height=args.size, fov_deg=args.fov, trajectory=args.trajectory,
         distance=args.distance, fps=args.fps, imu_rate=args.imu_rate, depth_noise=args.depth_noise,
-        imu_noise=args.imu_noise, lighting=args.lighting, occluders=args.occluders, distractor=args.distractor,
+        imu_noise=args.imu_noise, lighting=args.lighting, occluders=args.occluders,
+        static_occluders=args.static_occluders, distractor=args.distractor,
         background=tuple(args.background), fast_rotation_deg_s=args.fast_rotation, depth_dropout=args.depth_dropout,
         clean_test=args.clean_test, seed=args.seed,
     )

@@ -9,6 +9,11 @@ derivative of the same path) and depth dropouts (``depth_dropout``: that fractio
 depth in one small patch only); ``sim_settings.json`` lists the dropped frames and the measured
 rotation rates.
 
+Occluders (issue 8): ``occluders`` boxes in front of the camera, drawn anew for every frame
+(transient, like a hand or a person passing, which a robust loss can tell from the scene), and
+``static_occluders`` boxes fixed in the scene (the same in every view: to a static fit they are
+scene). Both, and the moving ``distractor``, are in RGB and depth but not in the object masks.
+
 With ``clean_test`` the test frames (:func:`holdout_splits`) are those of the clean capture of the
 same seed (no occluders, no distractor, fixed lighting; :func:`with_clean_test_frames`), so PSNR on
 them measures the static scene while the training frames keep the variants.
@@ -30,12 +35,13 @@ from ..sensors.depth_noise import kinect_depth
 from ..sensors.imu_noise import IMU_PRESETS, add_imu_noise
 from ..types import Capture, ImuSamples
 from .meshes import ColoredMesh
-from .raycast import MeshScene, shade_lambertian
+from .raycast import Hits, MeshScene, shade_lambertian
 from .trajectory import Attached, Trajectory, imu_readings
 
 GRAVITY_WORLD = np.array([0.0, -9.81, 0.0])
 UP = np.array([0.0, 1.0, 0.0])
 AMBIENT = 0.3
+DISTRACTOR_ID, TRANSIENT_ID = 1000, 1001  # Hits.mesh_id of the moving sphere and the transient occluders (the object is 0)
 FIXED_LIGHT = np.array([0.3, 1.0, 0.5])
 
 
@@ -63,7 +69,8 @@ class SimConfig:
     depth_noise: str = "none"  # none | kinect
     imu_noise: str = "none"  # none | euroc
     lighting: str = "fixed"  # fixed | varying (a random light per frame)
-    occluders: int = 0  # random boxes between the cameras and the object
+    occluders: int = 0  # transient boxes in front of the camera, placed anew in every frame (_transient_occluders)
+    static_occluders: int = 0  # random boxes fixed in the scene between the cameras and the object (_static_occluders)
     distractor: bool = False  # a sphere moving around the object
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     seed: int = 0
@@ -75,7 +82,7 @@ class SimConfig:
 @dataclass
 class SimOutput:
     capture: Capture
-    masks: np.ndarray  # [N, H, W] bool: the object is the nearest surface (False where an occluder or the distractor hides it)
+    masks: np.ndarray  # [N, H, W] bool: the object is the nearest surface (False where an occluder, static or transient, or the distractor hides it)
     normals: np.ndarray  # [N, H, W, 3] world normals (0 where nothing was hit)
     imu_world_from_body: np.ndarray | None  # [n_imu, 4, 4] ground-truth world_from_imu
     imu_truth: tuple[np.ndarray, np.ndarray] | None  # noise-free (gyro, accel)
@@ -157,7 +164,9 @@ def _sphere_poses(n: int, radius: float, rng: np.random.Generator) -> np.ndarray
     return look_at_pose(pos, np.zeros((1, 3)), UP[None])
 
 
-def _occluders(k: int, radius: float, rng: np.random.Generator) -> list[ColoredMesh]:
+def _static_occluders(k: int, radius: float, rng: np.random.Generator) -> list[ColoredMesh]:
+    """``k`` random boxes fixed in the scene, 0.45-0.7 ``radius`` from the centre: the same in every
+    view, so to a static fit they are part of the scene."""
     out = []
     for _ in range(k):
         size = rng.uniform(0.05, 0.15, 3)
@@ -166,6 +175,33 @@ def _occluders(k: int, radius: float, rng: np.random.Generator) -> list[ColoredM
         box.apply_translation([r * np.cos(a), rng.uniform(-0.2, 0.4), r * np.sin(a)])
         out.append(ColoredMesh(box.vertices, box.faces, np.tile(rng.uniform(0.1, 0.9, 3), (len(box.vertices), 1))))
     return out
+
+
+def _transient_occluders(k: int, world_from_cam: np.ndarray, fov_deg: float, rng: np.random.Generator) -> list[ColoredMesh]:
+    """``k`` boxes in front of one camera, like a hand or a person passing: each axis-aligned in the
+    camera frame at ``z`` = 0.3-0.6 of the camera's distance to the object centre (the origin), its
+    centre in the middle 60 % of the view, 10-25 % of the image width on a side (a 128-pixel frame:
+    13-32 pixels), of one random colour. Drawn anew for every frame."""
+    distance = float(np.linalg.norm(world_from_cam[:3, 3]))
+    tan_half = np.tan(np.radians(fov_deg) / 2)
+    out = []
+    for _ in range(k):
+        z = rng.uniform(0.3, 0.6) * distance
+        width = rng.uniform(0.1, 0.25, 2) * 2 * z * tan_half
+        box = trimesh.creation.box(extents=[width[0], width[1], rng.uniform(0.5, 1.0) * width.min()])
+        centre_cam = np.array([*(rng.uniform(-0.6, 0.6, 2) * z * tan_half), z])
+        vertices = (box.vertices + centre_cam) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+        out.append(ColoredMesh(vertices, box.faces, np.tile(rng.uniform(0.1, 0.9, 3), (len(vertices), 1))))
+    return out
+
+
+def _cover(hits: Hits, meshes: list[ColoredMesh], origins: np.ndarray, dirs: np.ndarray, mesh_id: int) -> None:
+    """Replace ``hits`` in place where one of ``meshes`` is nearer; those pixels get ``mesh_id``."""
+    other = MeshScene(meshes).cast(origins, dirs)
+    closer = other.t < hits.t
+    for name in ("t", "normal", "albedo"):
+        getattr(hits, name)[closer] = getattr(other, name)[closer]
+    hits.mesh_id[closer] = mesh_id
 
 
 def _distractor(t: float, duration: float) -> ColoredMesh:
@@ -191,20 +227,19 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
         world_from_cam = traj.world_from_body(times)
     f = 0.5 * cfg.width / np.tan(np.radians(cfg.fov_deg) / 2)
     intr = np.array([f, f, cfg.width / 2, cfg.height / 2])
-    static = MeshScene([mesh] + _occluders(cfg.occluders, radius, rng))
+    static = MeshScene([mesh] + _static_occluders(cfg.static_occluders, radius, rng))
     background = np.asarray(cfg.background, np.float64)
     images, depths, masks, normals = [], [], [], []
     dropped = depth_dropout_frames(cfg.views, cfg.depth_dropout, cfg.seed)
     dropout_rng = np.random.default_rng([cfg.seed, 3])
+    occluder_rng = np.random.default_rng([cfg.seed, 4])  # its own stream: the lighting and noise draws stay as without
     for k, pose in enumerate(world_from_cam):
         origins, dirs, dir_z_cam = world_rays(intr, pose, cfg.height, cfg.width)
         hits = static.cast(origins, dirs)
         if cfg.distractor:
-            moving = MeshScene([_distractor(times[k], duration)]).cast(origins, dirs)
-            closer = moving.t < hits.t
-            for name in ("t", "normal", "albedo"):
-                getattr(hits, name)[closer] = getattr(moving, name)[closer]
-            hits.mesh_id[closer] = 1000
+            _cover(hits, [_distractor(times[k], duration)], origins, dirs, DISTRACTOR_ID)
+        if cfg.occluders:
+            _cover(hits, _transient_occluders(cfg.occluders, pose, cfg.fov_deg, occluder_rng), origins, dirs, TRANSIENT_ID)
         light, gain = FIXED_LIGHT, 1.0
         if cfg.lighting == "varying":
             light = np.array([rng.normal(), abs(rng.normal()) + 0.3, rng.normal()])
@@ -256,9 +291,9 @@ def simulate(mesh: ColoredMesh, cfg: SimConfig) -> SimOutput:
 
 
 def clean_config(cfg: SimConfig) -> SimConfig:
-    """``cfg`` without the variants that are no part of the static scene: no occluders, no
-    distractor, fixed lighting (and no ``clean_test``)."""
-    return replace(cfg, occluders=0, distractor=False, lighting="fixed", clean_test=False)
+    """``cfg`` without the variants that are no part of the object: no occluders (static or
+    transient), no distractor, fixed lighting (and no ``clean_test``)."""
+    return replace(cfg, occluders=0, static_occluders=0, distractor=False, lighting="fixed", clean_test=False)
 
 
 def with_clean_test_frames(out: SimOutput, mesh: ColoredMesh) -> SimOutput:
