@@ -54,6 +54,28 @@ def test_nerfstudio_per_frame_intrinsics_distortion_and_depth_scale(nerfstudio_d
     assert cap.depths.max() > 2.0  # millimetre values read as 2 mm units
 
 
+def test_nerfstudio_skip_missing_leaves_out_the_frames_without_images(nerfstudio_dir, tiny_capture):
+    for k in (3, 10):
+        (nerfstudio_dir / "images" / f"frame_{k:04d}.png").unlink()
+    with pytest.raises(VoxfuseError, match="frame_0003.png: file not found"):
+        load_capture(nerfstudio_dir)
+    cap = load_capture(nerfstudio_dir, skip_missing=True)
+    n = tiny_capture.n_frames
+    assert cap.n_frames == n - 2 and cap.skipped_frames == ["images/frame_0003.png", "images/frame_0010.png"]
+    kept = [k for k in range(n) if k not in (3, 10)]
+    np.testing.assert_allclose(cap.world_from_cam, tiny_capture.world_from_cam[kept], atol=1e-12)
+    with pytest.raises(VoxfuseError, match="--skip-missing is for nerfstudio"):
+        load_capture(write_7scenes(nerfstudio_dir.parent / "rk", n=9), skip_missing=True)
+
+
+@requires_shared("nerf_real_fox")
+def test_fox_loads_with_skip_missing():
+    """The shared fox lists 67 frames and ships 50 images (its README names the 17 missing)."""
+    cap = load_capture(shared_data("nerf_real_fox"), downscale=8, skip_missing=True)
+    assert cap.n_frames == 50 and len(cap.skipped_frames) == 17
+    assert "images/0005.jpg" in cap.skipped_frames
+
+
 def test_7scenes_fixture(tmp_path):
     folder = write_7scenes(tmp_path / "rk", n=9)
     cap = load_capture(folder)

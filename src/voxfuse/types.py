@@ -74,6 +74,8 @@ class Capture:
             part of the object is False. Training uses them as an opacity target, which also pushes
             an occluder's pixels (and the object behind them, along those rays) towards transparency.
         imu: optional IMU stream; imu_from_cam: 4x4 extrinsic; gravity_world: 3-vector (m/s^2).
+        skipped_frames: names of frames the capture lists but whose image file is missing, left out
+            on request (``--skip-missing``); empty otherwise.
     """
 
     images: np.ndarray
@@ -91,6 +93,7 @@ class Capture:
     imu: ImuSamples | None = None
     imu_from_cam: np.ndarray | None = None
     gravity_world: np.ndarray | None = None
+    skipped_frames: list[str] = field(default_factory=list)
 
     @property
     def n_frames(self) -> int:

@@ -42,8 +42,9 @@ def detect_format(path: Path) -> str:
     )
 
 
-def load_capture(path: Path, fmt: str | None = None, downscale: int = 1) -> Capture:
+def load_capture(path: Path, fmt: str | None = None, downscale: int = 1, skip_missing: bool = False) -> Capture:
     """Load a capture in the named format (detected when ``fmt`` is None), resized by ``downscale``.
+    ``skip_missing`` (nerfstudio only) leaves out frames whose image file is missing.
 
     Before any frame is decoded, the memory it needs is estimated from the metadata
     (:func:`voxfuse.io.memory.check_capture_fits`): a capture too large for the machine is an error
@@ -59,4 +60,8 @@ def load_capture(path: Path, fmt: str | None = None, downscale: int = 1) -> Capt
     if path.is_file() and fmt == "blender":
         path = path.parent
     check_capture_fits(path, fmt, downscale)
+    if skip_missing:
+        if fmt != "nerfstudio":
+            raise VoxfuseError(f"{path}: --skip-missing is for nerfstudio captures (transforms.json), this is {fmt}")
+        return FORMATS[fmt][1](path, downscale=downscale, skip_missing=True)
     return FORMATS[fmt][1](path, downscale=downscale)

@@ -54,14 +54,31 @@ def _intrinsics(meta: dict, frame: dict, w: int, h: int, where: str) -> np.ndarr
     return np.array([fx, fy, get("cx", 0.5 * w), get("cy", 0.5 * h)], np.float64)
 
 
-def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
+def _present_frames(frames: list, folder: Path, meta_path: Path) -> tuple[list, list[str]]:
+    """The frames whose image file exists, and the ``file_path`` of those whose file does not."""
+    kept, skipped = [], []
+    for k, fr in enumerate(frames):
+        name = json_object(fr, f"{meta_path} frame {k}").get("file_path")
+        if isinstance(name, str) and not (folder / name).is_file():
+            skipped.append(name)
+        else:
+            kept.append(fr)  # a frame without a usable file_path gets its error below
+    return kept, skipped
+
+
+def load_nerfstudio(path: Path, downscale: int = 1, skip_missing: bool = False) -> Capture:
+    """Load ``transforms.json`` (see the module doc). ``skip_missing`` leaves out the frames whose
+    image file does not exist (listed in ``Capture.skipped_frames``) instead of stopping at the first."""
     path = Path(path)
     meta_path = path if path.suffix == ".json" else path / "transforms.json"
     folder = meta_path.parent
     meta = read_json(meta_path)
     frames = json_list(meta.get("frames", []), str(meta_path), "frames")
+    skipped: list[str] = []
+    if skip_missing:
+        frames, skipped = _present_frames(frames, folder, meta_path)
     if not frames:
-        raise VoxfuseError(f"{meta_path}: no frames listed")
+        raise VoxfuseError(f"{meta_path}: no frames listed" + (f" whose image exists ({len(skipped)} missing)" if skipped else ""))
     axes = meta.get("camera_axes", "opengl")
     if not isinstance(axes, str) or axes.lower() not in ("opengl", "opencv"):
         raise VoxfuseError(f"{meta_path}: camera_axes must be 'opengl' or 'opencv', got {axes!r}")
@@ -120,6 +137,7 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
         for split in ("train", "test"):
             key = f"{split}_filenames"
             listed = [json_text(f, str(meta_path), key) for f in json_list(meta[key], str(meta_path), key)]
+            listed = [f for f in listed if f not in skipped]
             missing = [f for f in listed if str(Path(f)) not in by_name]
             if missing:
                 raise VoxfuseError(f"{meta_path}: {split}_filenames lists unknown files, e.g. {missing[0]}")
@@ -147,4 +165,5 @@ def load_nerfstudio(path: Path, downscale: int = 1) -> Capture:
         imu=imu,
         imu_from_cam=imu_from_cam,
         gravity_world=gravity,
+        skipped_frames=skipped,
     ).validate()
