@@ -72,7 +72,8 @@ def add_parser(sub, name: str) -> None:
                    "and a trimmed photometric loss (--appearance, --robust-trim 0.2)")
     p.add_argument("--appearance", action="store_true", help="a per-frame affine colour map (lighting changes)")
     p.add_argument("--robust-trim", type=options.fraction(below_one=True), metavar="Q",
-                   help="leave each batch's worst fraction Q of rays out of the photometric loss (0 = off)")
+                   help="trimmed loss: from the last grid growth on, leave rays whose colour residual exceeds 3x the "
+                   "batch median and 0.25 out of the loss, at most a fraction Q of each batch (0 = off)")
     p.add_argument("--prior", metavar="PRIOR",
                    help="start from a learned prior's prediction from the training views instead of an empty grid: "
                    "'default' (the prior shipped in models/) or a prior file or `voxfuse prior train` folder; with "

@@ -55,8 +55,9 @@ class TrainConfig:
     # Joint pose refinement: per-frame SE(3) corrections of the training cameras (rad, scene
     # units), from the first growth on; gyro_weight keeps relative rotations near the gyroscope's.
     # Robust measures (training/robust.py; --robust turns on both): per-frame affine colour for
-    # lighting changes, and the fraction of each batch's worst rays left out of the photometric
-    # loss for occluders and moving objects. Not yet tuned on a validation split.
+    # lighting changes, and a trimmed loss for occluders and moving objects (rays whose residual
+    # exceeds 3x the batch median and 0.25 are left out, at most the fraction robust_trim of a
+    # batch, from the last growth on). Not yet tuned on a validation split.
     appearance: bool = False
     lr_appearance: float = 5e-3
     robust_trim: float = 0.0

@@ -37,7 +37,7 @@ from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
 from .pose_refinement import GyroPrior, PoseCorrections
-from .robust import FrameAppearance, trimmed_photometric_loss
+from .robust import FrameAppearance, inlier_rays, trim_in_effect, trimmed_photometric_loss
 from .smoothness import add_smoothness_gradient
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
@@ -263,16 +263,23 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     poses = current_poses(state, data)
     rays = data.rays(rows, pixels, poses)
     rgb_gt, depth_gt, mask_gt = data.targets(rows, pixels)
-    out = render_rays(scene.field, rays, scene.occupancy, scene.background.rgb(), scene.settings, offsets)
-    rgb = out.rgb if state.appearance is None else state.appearance.apply(out.rgb, rows)
+    bg = scene.background.rgb()
+    out = render_rays(scene.field, rays, scene.occupancy, bg, scene.settings, offsets)
+    rgb = out.rgb if state.appearance is None else state.appearance.apply(out.rgb, out.opacity, bg, rows)
     mse = photometric_loss(rgb, rgb_gt)
-    loss = trimmed_photometric_loss(rgb, rgb_gt, t.robust_trim) if t.robust_trim > 0 else mse
+    loss, keep = mse, None
+    if t.robust_trim > 0 and trim_in_effect(state.grown, len(t.grow_at), state.it - state.it_at_growth):
+        keep = inlier_rays(rgb, rgb_gt, t.robust_trim)  # dropped rays leave the mask and depth terms too
+        loss = trimmed_photometric_loss(rgb, rgb_gt, keep)
+        if depth_gt is not None:
+            depth_gt = torch.where(keep, depth_gt, torch.zeros_like(depth_gt))  # 0: no measurement
     if state.appearance is not None:
         loss = loss + state.appearance.penalty()
     if t.entropy_weight > 0:
         loss = loss + t.entropy_weight * opacity_entropy_loss(out.opacity)
     if mask_gt is not None:
-        loss = loss + t.mask_weight * mask_loss(out.opacity, mask_gt)
+        o, m = (out.opacity, mask_gt) if keep is None else (out.opacity[keep], mask_gt[keep])
+        loss = loss + t.mask_weight * mask_loss(o, m)
     if depth_gt is not None and t.depth_weight > 0:
         loss = loss + t.depth_weight * depth_l1_loss(z_from_t(out.depth, rays.dir_z_cam), depth_gt)
     if depth_gt is not None and t.line_of_sight_weight > 0 and state.grown:
