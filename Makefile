@@ -40,6 +40,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/stream.py --out bench_output
 	$(PY) benchmarks/viewer.py --out bench_output
 	$(PY) benchmarks/robustness.py --out bench_output
+	$(PY) benchmarks/fox.py --out bench_output
 
 # Retrain the shipped prior (models/prior_default.pt): build the procedural training objects and the
 # real test objects when missing, then an hour of 2-process DDP training (see models/README.md).
