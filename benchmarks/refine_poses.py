@@ -2,7 +2,7 @@
 
 The 100 training poses are perturbed by 3 deg and 5 cm (random axes, fixed seed) and written as a
 nerfstudio capture that points at the original images (test frames keep their true poses). Three
-fits of the same budget, each followed by `voxfuse eval` on the 200 test views:
+fits of the same budget (seconds, or iterations with --iters), each followed by `voxfuse eval` on the 200 test views:
   true poses | perturbed poses | perturbed poses + --refine-poses.
 Pose errors of the refined training cameras against the truth after a rigid SE(3) alignment
 (`voxfuse.evaluation.trajectory`, frame index as time). Targets (issue 7): mean rotation error
@@ -47,9 +47,9 @@ def pose_errors(est: np.ndarray, gt: np.ndarray) -> dict:
     return {"rotation_deg_mean": round(e.ate_rotation_deg["mean"], 4), "translation_mm_mean": round(1000 * e.ate_m["mean"], 2)}
 
 
-def fit_and_eval(capture: Path, run: Path, budget: float, extra: list[str]) -> dict:
+def fit_and_eval(capture: Path, run: Path, budget: list[str], extra: list[str]) -> dict:
     shutil.rmtree(run, ignore_errors=True)
-    train = run_measured(["train", str(capture), "--out", str(run), "--max-seconds", str(budget), "--quiet"] + extra)
+    train = run_measured(["train", str(capture), "--out", str(run), *budget, "--quiet"] + extra)
     run_measured(["eval", str(run)])
     m = json.loads((run / "metrics.json").read_text())
     s = json.loads((run / "train_summary.json").read_text())
@@ -60,7 +60,8 @@ def fit_and_eval(capture: Path, run: Path, budget: float, extra: list[str]) -> d
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--out", type=Path, default=Path("bench_output"))
-    p.add_argument("--budget", type=float, default=180)
+    p.add_argument("--budget", type=float, default=180, help="seconds per fit")
+    p.add_argument("--iters", type=int, help="an iteration budget per fit instead of --budget (repeatable under load)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     data = require(SHARED_DATA / "nerf_synthetic_lego_400")
@@ -76,13 +77,14 @@ def main() -> None:
     write_posed_transforms(root / "perturbed" / "transforms.json", cap, files, noisy, 4, extra=bg)
     rows = {"perturbation": pose_errors(noisy[train], given[train])}
     ds = ["--downscale", "4"]
-    rows["true_poses"] = fit_and_eval(root / "true", root / "run_true", args.budget, ds)
-    rows["perturbed"] = fit_and_eval(root / "perturbed", root / "run_perturbed", args.budget, ds)
-    rows["refined"] = fit_and_eval(root / "perturbed", root / "run_refined", args.budget, ds + ["--refine-poses"])
+    budget = ["--iters", str(args.iters)] if args.iters else ["--max-seconds", str(args.budget)]
+    rows["true_poses"] = fit_and_eval(root / "true", root / "run_true", budget, ds)
+    rows["perturbed"] = fit_and_eval(root / "perturbed", root / "run_perturbed", budget, ds)
+    rows["refined"] = fit_and_eval(root / "perturbed", root / "run_refined", budget, ds + ["--refine-poses"])
     refined = load_capture(root / "run_refined" / "refined_transforms.json", downscale=4).world_from_cam
     rows["refined_pose_errors"] = pose_errors(refined[train], given[train])
     print(json.dumps(rows, indent=2))
-    write_json(args.out / "refine_poses.json", {"benchmark": "refine_poses_lego_100px", "budget_s": args.budget,
+    write_json(args.out / "refine_poses.json", {"benchmark": "refine_poses_lego_100px", "budget": budget,
                                                 "machine": machine(), "results": rows})
 
 

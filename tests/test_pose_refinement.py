@@ -30,31 +30,101 @@ def _poses(n=6, seed=0):
     return p
 
 
-def test_gauge_projection_removes_a_rigid_motion_and_keeps_the_rest():
+def _velocities(corr, direction):
+    """First-order change of every corrected pose ``[F, 3, 4]`` along ``direction`` ``[F, 6]``."""
+    xi = corr.xi
+
+    def poses_at(d):
+        corr.xi = d
+        return corr.poses()[:, :3, :]
+
+    _, v = torch.autograd.functional.jvp(poses_at, (torch.zeros_like(xi).double(),), (direction.double(),))
+    corr.xi = xi
+    return v.reshape(-1).numpy()
+
+
+def _global_motions(poses):
+    """Pose velocities ``[7, F * 12]`` of the whole rig: rotations about the centroid, translations, scaling."""
+    t = poses[:, :3, 3]
+    c = t.mean(0)
+    rows = []
+    for k in range(3):
+        e = np.eye(3)[k]
+        v = np.zeros((len(poses), 3, 4))
+        v[:, :, :3] = np.cross(e[None, :, None], poses[:, :3, :3], axis=1)  # [e]x R
+        v[:, :, 3] = np.cross(e[None], t - c)
+        rows.append(v.reshape(-1))
+    for k in range(3):
+        v = np.zeros((len(poses), 3, 4))
+        v[:, k, 3] = 1.0
+        rows.append(v.reshape(-1))
+    v = np.zeros((len(poses), 3, 4))
+    v[:, :, 3] = t - c
+    rows.append(v.reshape(-1))
+    return np.stack(rows)
+
+
+def test_gauge_rows_are_exactly_the_rigid_motions_and_the_scaling_of_the_rig():
     poses = _poses()
-    centres = poses[:, :3, 3]
-    g = gauge_basis(centres)
-    np.testing.assert_allclose(g @ g.T, np.eye(6), atol=1e-12)
-    # a small rotation of every camera about the centroid plus a shift: entirely gauge
-    w, v = np.array([0.01, -0.02, 0.005]), np.array([0.1, 0.0, -0.05])
-    rigid = np.concatenate([np.tile(w, (6, 1)), np.cross(w, centres - centres.mean(0)) + v], 1).reshape(-1)
-    np.testing.assert_allclose(rigid - g.T @ (g @ rigid), 0.0, atol=1e-12)
-    # a correction of one frame alone is mostly kept
-    single = np.zeros((6, 6))
-    single[2] = [0.01, 0, 0, 0.02, 0, 0]
+    corr = PoseCorrections(poses, lr=0.01, centre=np.array([0.2, -0.1, 0.3]))
+    corr.given, corr.pivot, corr.dist = corr.given.double(), corr.pivot.double(), corr.dist.double()
+    g = corr._gauge.double()
+    np.testing.assert_allclose(g @ g.T, np.eye(7), atol=1e-6)
+    motions = _global_motions(poses)
+    for row in g:
+        v = _velocities(corr, row.reshape(-1, 6))
+        coef = np.linalg.lstsq(motions.T, v, rcond=None)[0]
+        np.testing.assert_allclose(motions.T @ coef, v, atol=1e-5)  # each gauge row moves the rig as one
+    # a correction of one frame alone is mostly kept, and what is kept is no rigid motion of the rig
+    single = torch.zeros(6, 6, dtype=torch.float64)
+    single[2] = torch.tensor([0.01, 0, 0, 0.02, 0, 0])
     kept = single.reshape(-1) - g.T @ (g @ single.reshape(-1))
-    assert np.linalg.norm(kept) > 0.8 * np.linalg.norm(single)
+    assert kept.norm() > 0.8 * single.norm()
+    v = _velocities(corr, kept.reshape(-1, 6))
+    coef = np.linalg.lstsq(motions.T, v, rcond=None)[0]
+    assert np.linalg.norm(v - motions.T @ coef) > 0.5 * np.linalg.norm(v)
+
+
+def test_gauge_has_no_scaling_for_cameras_sharing_a_centre():
+    poses = _poses()
+    poses[:, :3, 3] = [1.0, 2.0, 3.0]
+    assert gauge_basis(poses[:, :3, 3]).shape == (6, 36)
 
 
 def test_corrections_start_at_the_given_poses_and_step_projects_the_gauge():
     poses = _poses()
-    corr = PoseCorrections(poses, lr=0.01)
+    corr = PoseCorrections(poses, lr=0.01, centre=np.zeros(3))
     torch.testing.assert_close(corr.poses().double(), torch.from_numpy(poses), atol=1e-6, rtol=0)
     loss = (corr.poses()[:, :3, 3] ** 2).sum()  # pulls every camera towards the origin: partly a rigid shift
     loss.backward()
     corr.step(1.0)
-    g = torch.from_numpy(gauge_basis(poses[:, :3, 3]).astype(np.float32))
-    torch.testing.assert_close(g @ corr.xi.detach().reshape(-1), torch.zeros(6), atol=1e-6, rtol=0)
+    torch.testing.assert_close(corr._gauge @ corr.xi.detach().reshape(-1), torch.zeros(7), atol=1e-6, rtol=0)
+
+
+def test_omega_turns_the_camera_about_its_pivot_which_stays_put():
+    poses = _poses()
+    corr = PoseCorrections(poses, lr=0.01, centre=np.zeros(3))
+    with torch.no_grad():
+        corr.xi[:, :3] = torch.tensor([0.05, -0.02, 0.03])
+    moved = corr.refined()
+    d = np.linalg.norm(poses[:, :3, 3], axis=1)
+    pivot_before = poses[:, :3, 3] + d[:, None] * poses[:, :3, 2]
+    pivot_after = moved[:, :3, 3] + d[:, None] * moved[:, :3, 2]
+    np.testing.assert_allclose(pivot_after, pivot_before, atol=1e-5)
+    assert np.linalg.norm(moved[:, :3, 3] - poses[:, :3, 3], axis=1).min() > 0.05  # the centre moves (turning about it would not)
+
+
+def test_poses_are_live_from_the_warm_up_on_the_coarse_grid(tiny_capture):
+    cfg = preset("tiny")
+    cfg.train = dataclasses.replace(cfg.train, refine_poses=True, pose_warmup_iters=5)
+    state = trainer.initial_state(tiny_capture, cfg)
+    assert not trainer.refining(state)
+    state.it = 5
+    assert trainer.refining(state) and state.grown == 0
+    state.it, state.grown = 0, 1  # a growth before the warm-up ended (a short budget)
+    assert trainer.refining(state)
+    state.poses = None
+    assert not trainer.refining(state)
 
 
 def test_gyro_loss_is_zero_for_matching_rotations():
@@ -91,7 +161,7 @@ def test_refinement_recovers_a_small_perturbation(tmp_path, tiny_capture):
     trainer.fit(noisy, cfg, tmp_path / "run", show_progress=False)
     refined = np.load(tmp_path / "run" / "refined_poses.npy")[train]  # (an in-memory capture: no folder to name)
     after = _rotation_errors_deg(refined, tiny_capture.world_from_cam[train])
-    # measured: mean rotation error 2.0 -> ... deg
+    # measured (pivot corrections, live from iteration 25): rotation 2.0 -> 0.54 deg, translation 40 -> 25 mm
     assert after.mean() < 0.5 * before.mean(), (before.mean(), after.mean())
     t_before = np.linalg.norm(noisy.world_from_cam[train, :3, 3] - tiny_capture.world_from_cam[train, :3, 3], axis=1)
     t_after = np.linalg.norm(refined[:, :3, 3] - tiny_capture.world_from_cam[train, :3, 3], axis=1)

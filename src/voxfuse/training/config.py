@@ -52,8 +52,9 @@ class TrainConfig:
     render_weight_threshold: float = 1e-3
     background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned
     seed: int = 0
-    # Joint pose refinement: per-frame SE(3) corrections of the training cameras (rad, scene
-    # units), from the first growth on; gyro_weight keeps relative rotations near the gyroscope's.
+    # Joint pose refinement: per-frame SE(3) corrections of the training cameras about a pivot
+    # ahead of each (training/pose_refinement.py), live from iteration pose_warmup_iters on (on the
+    # coarse grid) or the first growth; gyro_weight keeps relative rotations near the gyroscope's.
     # Robust measures (training/robust.py; --robust turns on both): per-frame affine colour for
     # lighting changes, and a trimmed loss for occluders and moving objects (rays whose residual
     # exceeds 3x the batch median and 0.25 are left out, at most the fraction robust_trim of a
@@ -63,6 +64,7 @@ class TrainConfig:
     robust_trim: float = 0.0
     refine_poses: bool = False
     lr_poses: float = 2e-3
+    pose_warmup_iters: int = 25
     gyro_weight: float = 1.0
     checkpoint_every_s: float = 10.0  # written on a background thread
     # A learned prior file (voxfuse.prior): the fit starts from its prediction from the training

@@ -1,16 +1,31 @@
 """Per-frame SE(3) corrections of the training cameras, optimised jointly with the field.
 
-Frame ``f`` has a correction ``xi_f = (omega_f, tau_f)`` (rad, scene units) applied about its own
-camera centre, in world axes:
+Frame ``f`` has a correction ``xi_f = (omega_f, u_f)`` (rad, and translation in units of the
+frame's pivot distance ``d_f``) that turns the camera about its *pivot* ``p_f = t_f + d_f z_f``,
+the point ``d_f`` ahead on its optical axis ``z_f``, where ``d_f`` is the distance from the camera
+centre to the scene centre, and then moves it by ``d_f u_f`` (world axes):
 
-    ``R_f' = Exp(omega_f) R_f``,  ``t_f' = t_f + tau_f``.
+    ``R_f' = Exp(omega_f) R_f``,  ``t_f' = p_f + Exp(omega_f) (t_f - p_f) + d_f u_f``.
+
+Why about the pivot: a camera orbiting the object it looks at changes its image only by parallax,
+so in camera-centred coordinates that direction is the small difference of a rotation and a
+translation that each shift the whole image, and Adam (per coordinate) crawls along it. About the
+pivot, ``omega`` is that orbit and ``u`` the image shift, each a coordinate of its own, and the
+scaling by ``d_f`` gives both the same image motion per unit (about ``focal * step`` pixels).
+Measured on lego (3 deg / 5 cm, 100x100, an iteration budget under load): after 200 iterations
+3.00 deg / 48.8 mm went to 0.59 deg / 39.7 mm with camera-centred corrections live from iteration
+0, and to 0.48 deg / 37.4 mm about the pivot live from iteration 25 (from iteration 0 the pivot
+form first drifted to 160 mm, hence the trainer's warm-up).
 
 **Gauge.** The field and all cameras can move together by one rigid motion without changing any
-image, so that motion is removed from the corrections after every step: to first order, a
-rotation ``w`` of everything about the mean camera centre ``c`` changes frame ``f`` by
-``(w, w x (t_f - c))`` and a translation ``v`` by ``(0, v)``; these six directions are projected
-out of the stacked corrections. The refined cameras therefore stay in the given world frame, and
-held-out cameras (which keep their given poses) still line up with the field.
+image, and without depth by one scaling too, so these motions are removed from the corrections
+after every step: to first order, a rotation ``w`` of everything about the mean camera centre
+``c`` changes frame ``f`` by ``(w, w x (p_f - c) / d_f)``, a translation ``v`` by ``(0, v / d_f)``
+and a scaling by ``1 + s`` about ``c`` by ``(0, s (t_f - c) / d_f)``; these seven directions are
+projected out of the stacked corrections. The refined cameras therefore stay in the given world
+frame at the given scale, and held-out cameras (which keep their given poses) still line up with
+the field. (Measured on lego without depth: with the scaling left free, the cameras drifted 2 %
+outwards together in 600 iterations.)
 
 **IMU.** Where the capture has a gyroscope, ``gyro_rotation_loss`` keeps the relative rotation of
 consecutive training frames ``R_i'^T R_j'`` close to the preintegrated gyroscope's
@@ -51,19 +66,33 @@ def so3_log(rot: torch.Tensor) -> torch.Tensor:
     return scale[..., None] * vee
 
 
-def gauge_basis(centres: np.ndarray) -> np.ndarray:
-    """Orthonormal rows ``[6, F * 6]`` spanning the first-order rigid motions of all cameras (see
-    the module doc); ``centres`` ``[F, 3]`` are the given camera centres."""
+def pivots(world_from_cam: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pivot points ``[F, 3]`` and distances ``d_f`` ``[F]`` (see the module doc) of cameras
+    ``world_from_cam`` ``[F, 4, 4]`` about scene centre ``centre`` ``[3]``."""
+    t = world_from_cam[:, :3, 3]
+    d = np.maximum(np.linalg.norm(np.asarray(centre)[None] - t, axis=1), 1e-6)
+    return t + d[:, None] * world_from_cam[:, :3, 2], d
+
+
+def gauge_basis(centres: np.ndarray, pivot: np.ndarray | None = None, dist: np.ndarray | None = None) -> np.ndarray:
+    """Orthonormal rows ``[k, F * 6]`` spanning the first-order rigid motions and the scaling of
+    all cameras in the corrections' coordinates (see the module doc); ``centres`` ``[F, 3]`` are
+    the given camera centres, ``pivot`` ``[F, 3]`` and ``dist`` ``[F]`` the frames' pivots (default:
+    the centres themselves at distance 1, i.e. plain camera-centred corrections). ``k`` is 7, less
+    where cameras share a centre (one frame, a camera turning in place: no scaling)."""
     f = len(centres)
-    rel = centres - centres.mean(0)
-    g = np.zeros((6, f, 6))
+    pivot = centres if pivot is None else pivot
+    dist = np.ones(f) if dist is None else np.asarray(dist)
+    c = centres.mean(0)
+    g = np.zeros((7, f, 6))
     for k in range(3):
         e = np.eye(3)[k]
-        g[k, :, :3] = e  # rotation about the centroid: omega = e, tau = e x (t - c)
-        g[k, :, 3:] = np.cross(e[None], rel)
-        g[3 + k, :, 3 + k] = 1.0  # translation
-    q, _ = np.linalg.qr(g.reshape(6, -1).T)
-    return q.T
+        g[k, :, :3] = e  # rotation about the centroid: omega = e, u = e x (p - c) / d
+        g[k, :, 3:] = np.cross(e[None], pivot - c) / dist[:, None]
+        g[3 + k, :, 3 + k] = 1.0 / dist  # translation
+    g[6, :, 3:] = (centres - c) / dist[:, None]  # scaling about the centroid
+    _, sv, vt = np.linalg.svd(g.reshape(7, -1), full_matrices=False)
+    return vt[sv > 1e-9 * sv.max()]
 
 
 class GyroPrior:
@@ -95,16 +124,24 @@ class GyroPrior:
 
 class PoseCorrections:
     """Learnable ``xi`` ``[F, 6]`` for the training frames (and a gyro bias when a gyroscope prior
-    is given), their Adam optimiser and the gauge."""
+    is given), their Adam optimiser and the gauge; ``centre`` is the scene centre the pivots are
+    set from (kept in the state, so a resumed run keeps its pivots)."""
 
-    def __init__(self, world_from_cam: np.ndarray, lr: float, state: dict | None = None, gyro: GyroPrior | None = None):
+    def __init__(self, world_from_cam: np.ndarray, lr: float, centre: np.ndarray, state: dict | None = None,
+                 gyro: GyroPrior | None = None, start_iter: int = 0):
+        world_from_cam = np.asarray(world_from_cam, np.float64)
+        self.centre = np.asarray(centre if state is None else state.get("centre", centre), np.float64)
+        pivot, dist = pivots(world_from_cam, self.centre)
         self.given = torch.from_numpy(np.ascontiguousarray(world_from_cam, np.float32))
+        self.pivot = torch.from_numpy(pivot.astype(np.float32))
+        self.dist = torch.from_numpy(dist.astype(np.float32))
         self.xi = torch.zeros(len(world_from_cam), 6, requires_grad=True)
         self.gyro = gyro
+        self.start_iter = start_iter  # the trainer's first iteration with live corrections
         self.gyro_bias = torch.zeros(3, requires_grad=True)
         self.optimiser = torch.optim.Adam([self.xi, self.gyro_bias], lr=lr)
         self.lr = lr
-        basis = gauge_basis(np.asarray(world_from_cam)[:, :3, 3])
+        basis = gauge_basis(world_from_cam[:, :3, 3], pivot, dist)
         self._gauge = torch.from_numpy(basis.astype(np.float32))
         if state is not None:
             with torch.no_grad():
@@ -114,8 +151,11 @@ class PoseCorrections:
 
     def poses(self) -> torch.Tensor:
         """Corrected ``world_from_cam`` ``[F, 4, 4]`` (differentiable in ``xi``)."""
-        rot = so3_exp(self.xi[:, :3]) @ self.given[:, :3, :3]
-        top = torch.cat([rot, (self.given[:, :3, 3] + self.xi[:, 3:])[:, :, None]], -1)
+        turn = so3_exp(self.xi[:, :3])
+        rot = turn @ self.given[:, :3, :3]
+        arm = self.given[:, :3, 3] - self.pivot
+        centre = self.pivot + (turn @ arm[:, :, None])[:, :, 0] + self.dist[:, None] * self.xi[:, 3:]
+        top = torch.cat([rot, centre[:, :, None]], -1)
         bottom = self.given[:, 3:, :]
         return torch.cat([top, bottom], 1)
 
@@ -137,7 +177,7 @@ class PoseCorrections:
             return self.poses().double().numpy()
 
     def state(self) -> dict:
-        return {"xi": self.xi.detach().clone(), "gyro_bias": self.gyro_bias.detach().clone(),
+        return {"xi": self.xi.detach().clone(), "gyro_bias": self.gyro_bias.detach().clone(), "centre": self.centre.copy(),
                 "optimiser": self.optimiser.state_dict()}
 
 

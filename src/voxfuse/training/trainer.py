@@ -121,7 +121,8 @@ def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = N
     opt_d, opt_f = _grid_optimisers(cfg, field)
     poses = None
     if t.refine_poses:
-        poses = PoseCorrections(capture.world_from_cam[train_idx], t.lr_poses, gyro=GyroPrior.from_capture(capture, train_idx))
+        poses = PoseCorrections(capture.world_from_cam[train_idx], t.lr_poses, (field.lo + field.hi) / 2,
+                                gyro=GyroPrior.from_capture(capture, train_idx), start_iter=t.pose_warmup_iters)
     appearance = FrameAppearance(len(train_idx), t.lr_appearance) if t.appearance else None
     return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(t.seed),
                       grown=0 if start is None else 1, history=[], poses=poses, appearance=appearance, notes=[])
@@ -174,8 +175,8 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
     poses = None
     if cfg.train.refine_poses:
         train_idx = capture.splits["train"]
-        poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses, saved.get("poses"),
-                                GyroPrior.from_capture(capture, train_idx))
+        poses = PoseCorrections(capture.world_from_cam[train_idx], cfg.train.lr_poses, (field.lo + field.hi) / 2, saved.get("poses"),
+                                GyroPrior.from_capture(capture, train_idx), cfg.train.pose_warmup_iters)
     appearance = None
     if cfg.train.appearance:
         appearance = FrameAppearance(len(capture.splits["train"]), cfg.train.lr_appearance, saved.get("appearance"))
@@ -242,9 +243,11 @@ def growth_due(state: TrainState, cfg: RunConfig, progress: float) -> bool:
 
 
 def refining(state: TrainState) -> bool:
-    """Whether the pose corrections are live: from the first growth on, once there is a surface to
-    align to."""
-    return state.poses is not None and state.grown > 0
+    """Whether the pose corrections are live: from iteration ``pose_warmup_iters`` on, on the
+    coarse grid already (its wide basin, as in BARF's coarse-to-fine), or from the first growth if
+    that comes first. The warm-up gives the empty grid a blurred surface to align to: on lego
+    (3 deg / 5 cm) poses live from iteration 0 were pushed 16 cm off within 50 iterations."""
+    return state.poses is not None and (state.grown > 0 or state.it >= state.poses.start_iter)
 
 
 def current_poses(state: TrainState, data: TrainFrames) -> torch.Tensor:
