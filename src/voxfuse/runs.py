@@ -8,6 +8,7 @@ through this module.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +28,10 @@ from .training.config import RunConfig
 
 @dataclass
 class Background:
-    """Colour behind the field: fixed, or learned as ``sigmoid(logits)``."""
+    """Colour behind the field: fixed, or learned as ``sigmoid(logits)``. ``logits`` is ``[3]`` for
+    one colour, or ``[H, W, 3]`` for an environment map: a colour per direction (equirectangular:
+    column ``(atan2(d_y, d_x) / 2 pi + 1/2) W``, row ``acos(d_z) / pi H`` for the unit ray direction
+    ``d`` in world axes, bilinear), for real captures whose scenery lies outside the scene box."""
 
     logits: torch.Tensor
     learned: bool
@@ -38,14 +42,31 @@ class Background:
         return cls(torch.logit(rgb), learned=False)
 
     @classmethod
-    def trainable(cls, start_rgb=(0.5, 0.5, 0.5)) -> "Background":
-        """A learned colour starting at ``start_rgb`` (kept within 0.02-0.98, where the sigmoid is
-        not saturated)."""
+    def trainable(cls, start_rgb=(0.5, 0.5, 0.5), env_size: tuple[int, int] | None = None) -> "Background":
+        """A learned colour (or, with ``env_size = (H, W)``, environment map) starting at ``start_rgb``
+        everywhere (kept within 0.02-0.98, where the sigmoid is not saturated)."""
         rgb = torch.as_tensor(np.clip(np.asarray(start_rgb, np.float64), 0.02, 0.98), dtype=torch.float32)
-        return cls(torch.logit(rgb).requires_grad_(True), learned=True)
+        logits = torch.logit(rgb)
+        if env_size is not None:
+            logits = logits.expand(*env_size, 3).clone()
+        return cls(logits.requires_grad_(True), learned=True)
 
-    def rgb(self) -> torch.Tensor:
-        return torch.sigmoid(self.logits)
+    @property
+    def is_map(self) -> bool:
+        return self.logits.ndim == 3
+
+    def rgb(self, dirs: torch.Tensor | None = None) -> torch.Tensor:
+        """``[3]`` for one colour; ``[n, 3]`` along unit world directions ``dirs [n, 3]`` for a map."""
+        if not self.is_map:
+            return torch.sigmoid(self.logits)
+        if dirs is None:
+            raise ValueError("an environment-map background needs the ray directions")
+        d = torch.nn.functional.normalize(dirs.to(self.logits.dtype), dim=-1)
+        u = torch.atan2(d[:, 1], d[:, 0]) / math.pi  # [-1, 1] across the columns
+        v = 2.0 * torch.acos(d[:, 2].clamp(-1.0, 1.0)) / math.pi - 1.0  # [-1, 1] down the rows
+        grid = torch.stack([u, v], -1)[None, :, None, :]
+        image = torch.sigmoid(self.logits).permute(2, 0, 1)[None]
+        return torch.nn.functional.grid_sample(image, grid, align_corners=False, padding_mode="border")[0, :, :, 0].T
 
 
 def border_colour(images: np.ndarray) -> np.ndarray:
@@ -74,8 +95,9 @@ class FittedScene:
         return self._blocks[1]
 
     def render_rays(self, rays: Rays) -> RenderOutput:
-        return render_chunked(self.field, rays, self.occupancy, self.background.rgb().detach(), self.settings,
-                              blocks=self.blocks())
+        with torch.no_grad():
+            background = self.background.rgb(rays.dirs)
+        return render_chunked(self.field, rays, self.occupancy, background, self.settings, blocks=self.blocks())
 
     def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None):
         """Render one camera: rgb ``[H, W, 3]``, z-depth ``[H, W]`` (of the visible surface,
@@ -103,9 +125,10 @@ def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
 
 
 def capture_of_run(cfg: RunConfig) -> Capture:
-    """The capture a run was trained on, loaded as its config says (format, downscale, validation
-    split)."""
-    return with_validation_split(load_capture(Path(cfg.capture), cfg.format, cfg.downscale), cfg.val_every)
+    """The capture a run was trained on, loaded as its config says (format, downscale, frames
+    skipped for missing images, validation split)."""
+    capture = load_capture(Path(cfg.capture), cfg.format, cfg.downscale, cfg.skip_missing)
+    return with_validation_split(capture, cfg.val_every)
 
 
 def with_validation_split(capture: Capture, every: int) -> Capture:

@@ -35,6 +35,9 @@ def add_parser(sub, name: str) -> None:
                    help="hold every N-th training frame out as the validation split (not trained on; `voxfuse eval "
                    "--split val` scores it, so settings are chosen there and not on test); 0 = none (default); for "
                    "captures without their own val split (Blender has one)")
+    p.add_argument("--skip-missing", action="store_true",
+                   help="leave out frames whose image file is missing (nerfstudio captures; a warning says how many) "
+                   "instead of stopping at the first")
     p.add_argument("--max-seconds", type=options.positive(), metavar="S", help="stop after S seconds of training")
     p.add_argument("--iters", type=options.count(0), metavar="N",
                    help="stop after N iterations (default %d; 0 only with --prior: the prior's prediction is the run)"
@@ -50,8 +53,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--bbox", type=options.finite(), nargs=6, action=options.Box,
                    metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="scene box in world units, each MIN below its MAX (default: from depth or cameras)")
-    p.add_argument("--background", choices=["auto", "white", "black", "learned"],
-                   help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned)")
+    p.add_argument("--background", choices=["auto", "white", "black", "learned", "env"],
+                   help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned: one "
+                   "colour; env: a learned colour per direction, for real captures whose scenery is outside the box)")
     p.add_argument("--depth-weight", type=options.nonnegative(), help="weight of the L1 depth loss (metres)")
     p.add_argument("--tv-density", type=options.nonnegative(), metavar="W",
                    help="weight of the squared total variation of the density grid (smoothness, from the first growth on; "
@@ -131,6 +135,7 @@ def resolve_config(args) -> RunConfig:
     cfg.format = args.format
     cfg.downscale = args.downscale or 1
     cfg.val_every = args.val_every or 0
+    cfg.skip_missing = args.skip_missing
     cfg.bbox = tuple(args.bbox) if args.bbox else None
     return cfg
 
@@ -152,6 +157,7 @@ RUN_SHAPE = [
     ("--format", lambda a: a.format, lambda c: c.format or detect_format(Path(c.capture))),
     ("--downscale", lambda a: a.downscale, lambda c: c.downscale),
     ("--val-every", lambda a: a.val_every is not None, lambda c: c.val_every),
+    ("--skip-missing", lambda a: a.skip_missing, lambda c: c.skip_missing),
     ("--preset", lambda a: a.preset, _preset_of),
     ("--bbox", lambda a: a.bbox, lambda c: c.bbox),
     ("--seed", lambda a: a.seed is not None, lambda c: c.train.seed),
@@ -207,6 +213,9 @@ def run(args) -> int:
             raise VoxfuseError(f"{args.out}: already holds a run; pass --resume to continue it or choose another --out")
         cfg = resolve_config(args)
     capture = capture_of_run(cfg)
+    if capture.skipped_frames:
+        print(f"warning: left out {len(capture.skipped_frames)} frames listed by the capture whose image is missing "
+              f"(--skip-missing), e.g. {capture.skipped_frames[0]}", file=sys.stderr)
     if capture.depths is None and cfg.train.depth_weight and args.depth_weight:
         print("note: the capture has no depth; the depth loss is off", file=sys.stderr)
     print(f"capture: {capture.source}, {capture.n_frames} frames {capture.width}x{capture.height}, "

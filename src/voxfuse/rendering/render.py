@@ -81,19 +81,22 @@ def render_chunked(
     blocks: np.ndarray | None = None,
 ) -> RenderOutput:
     """:func:`render_rays` without gradients, in chunks of rays to bound memory, reusing the
-    sampler's opacities (see the module doc)."""
+    sampler's opacities (see the module doc). ``background`` is one colour ``[3]`` or one per ray
+    ``[n_rays, 3]``."""
     outs = []
     blocks = block_occupancy(occupancy) if blocks is None else blocks
+    per_ray = background is not None and background.ndim == 2
     with torch.no_grad():
         for s in range(0, len(rays), chunk):
             part = rays[s : s + chunk]
+            bg = background[s : s + chunk] if per_ray else background
             if settings.weight_threshold > 0:
                 samples, alpha = march_visible(part, field.lo, field.hi, occupancy, field.step, field.density_grid(),
                                                settings.weight_threshold, settings.near, settings.far, blocks=blocks)
                 rgb = field.rgb(samples.positions, part.dirs, samples.ray_ids)
-                outs.append(accumulate(samples, weights_from_alphas(samples, alpha), rgb, background))
+                outs.append(accumulate(samples, weights_from_alphas(samples, alpha), rgb, bg))
             else:
-                outs.append(render_rays(field, part, occupancy, background, settings, blocks=blocks))
+                outs.append(render_rays(field, part, occupancy, bg, settings, blocks=blocks))
     return RenderOutput(
         rgb=torch.cat([o.rgb for o in outs]),
         depth=torch.cat([o.depth for o in outs]),

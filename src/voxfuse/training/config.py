@@ -50,7 +50,7 @@ class TrainConfig:
     # Rendering after training (eval, render, viewer) skips samples below this weight: measured on
     # lego, 1e-3 instead of 1e-4 changes test PSNR by -0.004 dB and renders 1.7x faster.
     render_weight_threshold: float = 1e-3
-    background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned
+    background: str = "auto"  # auto (capture's colour, else learned) | white | black | learned | env (a learned colour per direction)
     seed: int = 0
     # Joint pose refinement: per-frame SE(3) corrections of the training cameras about a pivot
     # ahead of each (training/pose_refinement.py), live from iteration pose_warmup_iters on (on the
@@ -83,6 +83,7 @@ class RunConfig:
     # Every val_every-th training frame is held out as the validation split ("val", never trained
     # on) for captures without one (Blender has its own); 0 = none. Settings are chosen on it.
     val_every: int = 0
+    skip_missing: bool = False  # leave out frames whose image file is missing (nerfstudio)
     train: TrainConfig = field(default_factory=TrainConfig)
     grid: GridConfig = field(default_factory=GridConfig)
 

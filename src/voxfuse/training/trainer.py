@@ -45,6 +45,7 @@ MIN_OCCUPIED_CELLS = 27  # fewer occupied cells than this at a growth: the box i
 LOG_EVERY_S = 10.0
 OBSERVE_EVERY_S = 3.0  # how often an observer (the live viewer) is handed the scene and the curves (each hand-over costs the viewer a full frame)
 COLLAPSE_CHECK_RAYS = 8192
+ENV_MAP_SIZE = (64, 128)  # rows x columns of a learned environment-map background (--background env): 2.8 deg texels
 
 
 @dataclass
@@ -116,6 +117,7 @@ def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = N
         "white": lambda: Background.fixed((1.0, 1.0, 1.0)),
         "black": lambda: Background.fixed((0.0, 0.0, 0.0)),
         "learned": lambda: Background.trainable(border_colour(capture.images[train_idx])),
+        "env": lambda: Background.trainable(border_colour(capture.images[train_idx]), ENV_MAP_SIZE),
     }[mode]()
     scene = FittedScene(field, bg, occupancy, settings)
     opt_d, opt_f = _grid_optimisers(cfg, field)
@@ -266,8 +268,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     poses = current_poses(state, data)
     rays = data.rays(rows, pixels, poses)
     rgb_gt, depth_gt, mask_gt = data.targets(rows, pixels)
-    bg = scene.background.rgb()
-    out = render_rays(scene.field, rays, scene.occupancy, bg, scene.settings, offsets)
+    bg = scene.background.rgb(rays.dirs)
+    out = render_rays(scene.field, rays, scene.occupancy, bg, scene.settings, offsets, scene.blocks())
     rgb = out.rgb if state.appearance is None else state.appearance.apply(out.rgb, out.opacity, bg, rows)
     mse = photometric_loss(rgb, rgb_gt)
     loss, keep = mse, None
@@ -355,7 +357,7 @@ def collapse_check(state: TrainState, data: TrainFrames) -> dict:
         rays = data.rays(rows, pixels, current_poses(state, data))
         out = state.scene.render_rays(rays)
         rgb_gt = data.targets(rows, pixels)[0]
-        bg = state.scene.background.rgb().detach()
+        bg = state.scene.background.rgb(rays.dirs)
         psnr = psnr_from_mse(float(photometric_loss(out.rgb, rgb_gt)))
         psnr_bg = psnr_from_mse(float(photometric_loss(bg.expand_as(rgb_gt), rgb_gt)))
     opacity = float(out.opacity.mean())
