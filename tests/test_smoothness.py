@@ -8,7 +8,6 @@ import dataclasses
 import numpy as np
 import torch
 
-from voxfuse.rendering import kernels
 from voxfuse.rendering.interp import GradSink
 from voxfuse.training import trainer
 from voxfuse.training.checkpoint import load_checkpoint
