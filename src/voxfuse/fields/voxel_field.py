@@ -182,7 +182,7 @@ class VoxelField:
         h = scratch.get("decoder_first_layer", (n, first.out_features))  # consumed here, never returned
         base = np.empty((n, 3), np.float32)
         kernels.trilinear_linear_relu(
-            self.features.numpy(), coords, np.ascontiguousarray(first.weight.detach().numpy().T), first.bias.detach().numpy(),
+            self.features.detach().numpy(), coords, np.ascontiguousarray(first.weight.detach().numpy().T), first.bias.detach().numpy(),
             np.ascontiguousarray(self.mlp.dir_in(dir_enc).numpy()), ray_ids.numpy(), h, base,
         )
         h, rgb = torch.from_numpy(h), torch.from_numpy(base)
