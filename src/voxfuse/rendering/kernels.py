@@ -34,6 +34,18 @@ def _corner(u, n):
     return i0, u - i0
 
 
+@nb.njit(inline="always")
+def _cell_weights(coords, n, nx, ny, nz):
+    """Lower corner ``(i, j, k)`` of point ``n`` and its 8 trilinear weights ``w_abc`` (a, b, c: the
+    x, y, z offsets), ``w = prod (f or 1 - f)`` per axis."""
+    i, fx = _corner(coords[n, 0], nx)
+    j, fy = _corner(coords[n, 1], ny)
+    k, fz = _corner(coords[n, 2], nz)
+    gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+    return (i, j, k, gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz,
+            fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz)
+
+
 @nb.njit(parallel=True, **_JIT)
 def trilinear_forward(grid, coords, out):
     """``out[n] = sum_corners w_c grid[corner]`` with ``w = prod (f or 1 - f)`` per axis, for the
@@ -41,12 +53,7 @@ def trilinear_forward(grid, coords, out):
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
     nc = out.shape[1]
     for n in nb.prange(coords.shape[0]):
-        i, fx = _corner(coords[n, 0], nx)
-        j, fy = _corner(coords[n, 1], ny)
-        k, fz = _corner(coords[n, 2], nz)
-        gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
-        w000, w001, w010, w011 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
-        w100, w101, w110, w111 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+        i, j, k, w000, w001, w010, w011, w100, w101, w110, w111 = _cell_weights(coords, n, nx, ny, nz)
         for c in range(nc):
             out[n, c] = (
                 w000 * grid[i, j, k, c] + w001 * grid[i, j, k + 1, c]
@@ -69,12 +76,7 @@ def trilinear_linear_relu(grid, coords, weight_t, bias, row_term, rows, out, fir
     for b in nb.prange((n_samples + 255) // 256):
         acc = np.empty(width, np.float32)
         for n in range(b * 256, min(n_samples, (b + 1) * 256)):
-            i, fx = _corner(coords[n, 0], nx)
-            j, fy = _corner(coords[n, 1], ny)
-            k, fz = _corner(coords[n, 2], nz)
-            gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
-            w000, w001, w010, w011 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
-            w100, w101, w110, w111 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+            i, j, k, w000, w001, w010, w011, w100, w101, w110, w111 = _cell_weights(coords, n, nx, ny, nz)
             row = rows[n]
             for q in range(width):
                 acc[q] = bias[q] + row_term[row, q]
