@@ -10,6 +10,7 @@ import pytest
 from PIL import Image
 
 from voxfuse.conventions import opengl_from_opencv_pose
+from voxfuse.sim.meshes import ColoredMesh
 from voxfuse.sim.procedural import orbit_cameras, render_capture, write_nerfstudio
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -78,3 +79,17 @@ def write_7scenes(folder: Path, n: int = 3, size=(8, 6)) -> Path:
         pose[0, 3] = 0.1 * k
         np.savetxt(folder / f"{stem}.pose.txt", pose)
     return folder
+
+
+def box_and_ball(colour_of=lambda v: np.tile([0.8, 0.3, 0.15], (len(v), 1))) -> ColoredMesh:
+    """A box with a ball on top, centred and normalised to a unit diagonal; ``colour_of(vertices)``
+    gives the vertex colours (orange by default)."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.6, 0.3, 0.4))
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.2)
+    ball.apply_translation([0, 0.3, 0])
+    m = trimesh.util.concatenate([box, ball])
+    v = m.vertices - 0.5 * (m.vertices.max(0) + m.vertices.min(0))
+    v /= np.linalg.norm(m.vertices.max(0) - m.vertices.min(0))
+    return ColoredMesh(v, np.asarray(m.faces), colour_of(v))

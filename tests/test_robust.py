@@ -3,8 +3,8 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-import trimesh
 
+from conftest import box_and_ball
 from voxfuse.evaluation.evaluate import evaluate_scene
 from voxfuse.runs import load_run
 from voxfuse.sim.meshes import ColoredMesh
@@ -109,14 +109,8 @@ def test_appearance_absorbs_a_lighting_change(tmp_path, tiny_capture):
 
 
 def toy_mesh() -> ColoredMesh:
-    """A box (orange) with a ball (blue) on top, normalised to a unit diagonal."""
-    box = trimesh.creation.box(extents=(0.6, 0.3, 0.4))
-    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.2)
-    ball.apply_translation([0, 0.3, 0])
-    m = trimesh.util.concatenate([box, ball])
-    v = m.vertices - 0.5 * (m.vertices.max(0) + m.vertices.min(0))
-    v /= np.linalg.norm(m.vertices.max(0) - m.vertices.min(0))
-    return ColoredMesh(v, np.asarray(m.faces), np.where(v[:, 1:2] > 0.1, [0.2, 0.4, 0.8], [0.8, 0.3, 0.15]))
+    """A box (orange) with a ball (blue) on top."""
+    return box_and_ball(lambda v: np.where(v[:, 1:2] > 0.1, [0.2, 0.4, 0.8], [0.8, 0.3, 0.15]))
 
 
 def test_trimmed_fit_beats_the_plain_fit_under_transient_occluders(tmp_path):

@@ -5,11 +5,10 @@ import json
 
 import numpy as np
 import pytest
-import trimesh
 
+from conftest import box_and_ball
 from voxfuse.cli.main import main
 from voxfuse.io import load_capture
-from voxfuse.sim.meshes import ColoredMesh
 from voxfuse.sim.simulate import SimConfig, clean_config, simulate
 
 BASE = SimConfig(views=17, width=32, height=32, trajectory="handheld", depth_noise="kinect", seed=5)
@@ -17,13 +16,7 @@ BASE = SimConfig(views=17, width=32, height=32, trajectory="handheld", depth_noi
 
 @pytest.fixture(scope="module")
 def mesh():
-    box = trimesh.creation.box(extents=(0.6, 0.3, 0.4))
-    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.2)
-    ball.apply_translation([0, 0.3, 0])
-    m = trimesh.util.concatenate([box, ball])
-    v = m.vertices - 0.5 * (m.vertices.max(0) + m.vertices.min(0))
-    v /= np.linalg.norm(m.vertices.max(0) - m.vertices.min(0))
-    return ColoredMesh(v, np.asarray(m.faces), np.tile([0.8, 0.3, 0.15], (len(v), 1)))
+    return box_and_ball()
 
 
 @pytest.fixture(scope="module")
