@@ -127,6 +127,12 @@ def fraction(below_one: bool = False) -> Number:
     return Number(float, 0.0, 1.0, hi_open=below_one)
 
 
+def smoothing_rate() -> Number:
+    """A diffusion rate per iteration for the grids' smoothness step: from 0 (off) to below 1/6, where
+    the explicit step stops being stable (training/smoothness.py)."""
+    return Number(float, 0.0, 1.0 / 6.0, hi_open=True)
+
+
 def opacity() -> Number:
     """A surface level as a voxel's opacity, strictly between 0 and 1."""
     return Number(float, 0.0, 1.0, lo_open=True, hi_open=True)

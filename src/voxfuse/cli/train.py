@@ -57,11 +57,11 @@ def add_parser(sub, name: str) -> None:
                    help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned: one "
                    "colour; env: a learned colour per direction, for real captures whose scenery is outside the box)")
     p.add_argument("--depth-weight", type=options.nonnegative(), help="weight of the L1 depth loss (metres)")
-    p.add_argument("--tv-density", type=options.nonnegative(), metavar="W",
-                   help="weight of the squared total variation of the density grid (smoothness, from the first growth on; "
-                   "default 0 = off)")
-    p.add_argument("--tv-features", type=options.nonnegative(), metavar="W",
-                   help="weight of the squared total variation of the feature grid (default 0 = off)")
+    p.add_argument("--tv-density", type=options.smoothing_rate(), metavar="RATE",
+                   help="smoothness of the density grid: each iteration moves every touched vertex by RATE times the "
+                   "gradient of the squared total variation, outside Adam (from the first growth on; default 0 = off)")
+    p.add_argument("--tv-features", type=options.smoothing_rate(), metavar="RATE",
+                   help="the same for the feature grid (default 0 = off)")
     p.add_argument("--depth-seed", type=options.fraction(below_one=True), metavar="ALPHA",
                    help="start the density at step opacity ALPHA around the measured depth (0 = off, the default)")
     p.add_argument("--batch-rays", type=options.batch_rays(), help="rays per iteration")

@@ -364,11 +364,13 @@ def adam_update_rows(param, grad, m, v, rows, lr, beta1, beta2, eps, bc1, bc2):
 
 
 @nb.njit(parallel=True, **_JIT)
-def add_smoothness_grad_rows(grid, grad, rows, weight):
-    """For each listed vertex ``v`` (flat index over ``X * Y * Z``) of the ``[X, Y, Z, C]`` grid:
-    ``grad[v] += weight * sum_{n in N6(v)} (grid[v] - grid[n])``, the gradient with respect to
-    ``grid[v]`` of ``weight / 2 * sum over grid edges (u, n) of |grid[u] - grid[n]|^2`` (the squared
-    total variation; neighbours outside the grid are left out). Other vertices are untouched."""
+def smoothness_step_rows(grid, rows, rate, step):
+    """One explicit step down the squared total variation at the listed vertices (flat indices over
+    ``X * Y * Z``) of the ``[X, Y, Z, C]`` grid: ``grid[v] -= rate * sum_{n in N6(v)} (grid[v] -
+    grid[n])``, the gradient with respect to ``grid[v]`` of ``1/2 sum over grid edges (u, n) of
+    |grid[u] - grid[n]|^2`` (neighbours outside the grid are left out). Every step is computed from
+    the grid before any vertex moves (``step`` is ``[len(rows), C]`` scratch), so the result does not
+    depend on the order of ``rows``; other vertices are untouched."""
     nx, ny, nz, nc = grid.shape
     for q in nb.prange(rows.shape[0]):
         r = rows[q]
@@ -390,4 +392,11 @@ def add_smoothness_grad_rows(grid, grad, rows, weight):
                 acc += g - grid[i, j, k - 1, c]
             if k < nz - 1:
                 acc += g - grid[i, j, k + 1, c]
-            grad[i, j, k, c] += weight * acc
+            step[q, c] = rate * acc
+    for q in nb.prange(rows.shape[0]):
+        r = rows[q]
+        i = r // (ny * nz)
+        j = (r // nz) % ny
+        k = r % nz
+        for c in range(nc):
+            grid[i, j, k, c] -= step[q, c]

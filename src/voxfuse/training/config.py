@@ -32,8 +32,9 @@ class TrainConfig:
     masks: str = "auto"
     line_of_sight_weight: float = 0.1  # weight outside +-margin of the measured depth (depth captures)
     line_of_sight_margin_voxels: float = 2.0
-    # Squared total variation of the density and feature grids (training/smoothness.py), from the
-    # first growth on; 0 = off. Not yet chosen on a validation split, so off by default.
+    # Smoothness step rates of the density and feature grids (training/smoothness.py: an explicit
+    # step down the squared total variation at touched vertices, scaled like the learning rate),
+    # from the first growth on; 0 = off.
     tv_density: float = 0.0
     tv_features: float = 0.0
     grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows

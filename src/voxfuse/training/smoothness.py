@@ -2,9 +2,13 @@
 grids), so that longer fits do not overfit the training views with high-frequency noise.
 
 ``TV(G) = 1/2 sum over grid edges (u, n) of |G[u] - G[n]|^2``; its gradient at a vertex ``v`` is
-``sum_{n in N6(v)} (G[v] - G[n])``. The fit adds ``weight * dTV/dG`` only at the vertices the batch
-touched (``kernels.add_smoothness_grad_rows``), so a step stays O(touched) like the lazy Adam that
-applies it; :func:`total_variation` is the dense reference the kernel is tested against.
+``sum_{n in N6(v)} (G[v] - G[n])``. The fit applies it as its own explicit step,
+``G[v] -= rate * dTV/dG[v]`` at the vertices the batch touched (``kernels.smoothness_step_rows``),
+outside the lazy Adam: Adam normalises each vertex's gradient (eps 1e-15), so a TV gradient added
+to a vertex whose photometric gradient is near zero would move it by a full learning-rate step
+whatever its weight (measured on lego: weights down to 1e-6 gave foggy fields). ``rate`` is a
+diffusion rate per iteration (dimensionless; the step is stable below 1/6 on a 6-neighbour grid).
+:func:`total_variation` is the dense reference the kernel is tested against.
 """
 
 from __future__ import annotations
@@ -14,6 +18,9 @@ import torch
 
 from ..rendering import kernels
 from ..rendering.interp import GradSink
+from ..rendering.scratch import scratch
+
+STABLE_RATE = 1.0 / 6.0
 
 
 def total_variation(grid: torch.Tensor) -> torch.Tensor:
@@ -21,9 +28,13 @@ def total_variation(grid: torch.Tensor) -> torch.Tensor:
     return 0.5 * sum((grid.diff(dim=axis) ** 2).sum() for axis in range(3))
 
 
-def add_smoothness_gradient(grid: torch.Tensor, sink: GradSink, weight: float) -> None:
-    """Add ``weight * dTV/dG`` to the sink's gradient at the vertices it marks as touched."""
-    if weight <= 0:
+def smooth_touched(grid: torch.Tensor, sink: GradSink, rate: float) -> None:
+    """``G[v] -= rate * dTV/dG[v]`` in place at the vertices the sink marks as touched (the mask is
+    left for the optimiser). ``rate`` must lie in ``[0, 1/6)``: larger explicit steps diverge."""
+    if rate <= 0:
         return
+    if rate >= STABLE_RATE:
+        raise ValueError(f"smoothness rate {rate} is unstable: it must be below 1/6")
     rows = np.flatnonzero(sink.touched)
-    kernels.add_smoothness_grad_rows(grid.detach().numpy(), sink.grad, rows, np.float32(weight))
+    step = scratch.get("smoothness_step", (rows.shape[0], grid.shape[-1]))
+    kernels.smoothness_step_rows(grid.detach().numpy(), rows, np.float32(rate), step)

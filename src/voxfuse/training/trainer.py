@@ -38,7 +38,7 @@ from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entrop
 from .optim import SparseGridAdam
 from .pose_refinement import GyroPrior, PoseCorrections
 from .robust import FrameAppearance, inlier_rays, trim_in_effect, trimmed_photometric_loss
-from .smoothness import add_smoothness_gradient
+from .smoothness import smooth_touched
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
 MIN_OCCUPIED_CELLS = 27  # fewer occupied cells than this at a growth: the box is kept, not tightened
@@ -299,8 +299,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     state.opt_dense.zero_grad(set_to_none=True)
     loss.backward()
     if state.grown:
-        add_smoothness_gradient(scene.field.density, scene.field.density_sink, t.tv_density)
-        add_smoothness_gradient(scene.field.features, scene.field.feature_sink, t.tv_features)
+        smooth_touched(scene.field.density, scene.field.density_sink, t.tv_density * lr_scale)
+        smooth_touched(scene.field.features, scene.field.feature_sink, t.tv_features * lr_scale)
     state.opt_density.step(lr_scale)
     state.opt_features.step(lr_scale)
     for group in state.opt_dense.param_groups:
