@@ -290,6 +290,37 @@ def test_a_stream_names_and_skips_a_frame_that_fails_to_load(tmp_path, nerfstudi
     assert any("frame_0006" in w for w in summary["warnings"])
 
 
+class ShiftedPoses(GivenPoses):
+    """An "estimating" tracker: the ground truth moved 0.2 m along x; frame 8 (held out) is lost."""
+
+    description = "ground truth + 0.2 m in x (test)"
+
+    def track(self, frame):
+        pose = frame.world_from_cam.copy()
+        pose[0, 3] += 0.2
+        return TrackedPose(pose, "lost" if frame.index == 8 else "tracked")
+
+
+def test_a_tracked_stream_is_scored_at_its_own_poses(tmp_path, nerfstudio_dir):
+    """Held-out frames are rendered at the poses the stream gave them (the map's frame), not at the
+    capture's; lost frames are left out of the score."""
+    from voxfuse.runs import capture_of_run
+
+    run = tmp_path / "run"
+    s = run_stream(CaptureReplay(nerfstudio_dir, rate=None), preset("tiny"), run, ShiftedPoses(),
+                   scfg=StreamConfig(finish_seconds=0.0), quiet=True)
+    assert s["scored_capture"] == "stream_transforms.json" and s["frames_left_out_of_scoring"] == 1
+    _, cfg, _ = load_run(run)
+    assert cfg.format == "nerfstudio" and cfg.capture.endswith("stream_transforms.json")
+    scored, given = capture_of_run(cfg), load_capture(nerfstudio_dir)
+    assert list(scored.splits["test"]) == [0, 16]  # frame 8 was lost
+    shift = scored.world_from_cam[:, :3, 3] - given.world_from_cam[:, :3, 3]
+    np.testing.assert_allclose(shift[[0, 16]], [[0.2, 0, 0]] * 2, atol=1e-6)
+    np.testing.assert_allclose(scored.images[16], given.images[16])  # the original files
+    assert main(["eval", str(run)]) == 0
+    assert json.loads((run / "metrics.json").read_text())["n_images"] == 2
+
+
 class SlowPoses(GivenPoses):
     """Ground-truth poses that take 0.1 s of the fake clock per frame."""
 

@@ -25,6 +25,7 @@ from ..io.euroc import read_euroc_imu
 from ..io.formats import detect_format
 from ..io.images import downscale_depth, downscale_image, read_depth, read_mask, read_rgb
 from ..io.nerfstudio import DISTORTION_KEYS, _intrinsics
+from ..io.posed_transforms import SourceFiles
 from ..io.sevenscenes import DEFAULT_K, _read_matrix
 from ..io.tum import (ASSOCIATION_TOLERANCE_S, DEFAULT_INTRINSICS, INTRINSICS, TUM_DEPTH_METRES_PER_UNIT, _file_list,
                       _nearest, read_tum_accelerometer, read_tum_trajectory)
@@ -91,6 +92,13 @@ class CaptureIndex:
 
     def __post_init__(self):
         self._test_set = set(int(i) for i in self.splits["test"]) - set(int(i) for i in self.splits["train"])
+
+    def source_files(self) -> SourceFiles:
+        """The frames' original files, for writing the capture again with other poses
+        (:func:`voxfuse.io.posed_transforms.write_posed_transforms` takes the index as its capture)."""
+        depths = [f.depth for f in self.files] if self.has_depth else None
+        masks = [f.mask for f in self.files] if self.has_masks else None
+        return SourceFiles([f.rgb for f in self.files], depths, masks, self.depth_scale, tuple(self.depth_invalid))
 
     def load_frame(self, k: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Decode frame ``k``: rgb ``[H, W, 3]`` in [0, 1], z-depth ``[H, W]`` (m, 0 = invalid) or

@@ -20,6 +20,7 @@ have kept up in real time) after it arrived.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -34,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VoxfuseError
+from ..io.posed_transforms import write_posed_transforms
 from ..io.tum import write_tum_trajectory
 from ..training.checkpoint import BackgroundCheckpointer, save_checkpoint
 from ..training.config import RunConfig
@@ -113,7 +115,7 @@ class _Shared:
 
     keyframes: queue.Queue = field(default_factory=queue.Queue)
     frames: list = field(default_factory=list)
-    poses: list = field(default_factory=list)  # (timestamp, world_from_cam) of every posed frame
+    poses: list = field(default_factory=list)  # (index, timestamp, world_from_cam) of every posed frame
     errors: list = field(default_factory=list)
     stop: threading.Event = field(default_factory=threading.Event)
     go: threading.Event = field(default_factory=threading.Event)  # mapping is ready: start pulling frames
@@ -206,7 +208,7 @@ class _Tracking:
                 sh.keyframes.put(Keyframe(frame.index, frame.name, frame.timestamp, frame.rgb, frame.depth, frame.mask,
                                           frame.intrinsics, frame.distortion, np.asarray(result.world_from_cam, np.float64)))
         sh.frames.append(rec)
-        sh.poses.append((frame.timestamp, np.asarray(result.world_from_cam, np.float64)))
+        sh.poses.append((frame.index, frame.timestamp, np.asarray(result.world_from_cam, np.float64)))
         sh.last_frame_tracked_at = done
         if rec.late_by_s > 0:
             self.log.late(rec, self.interval)
@@ -351,6 +353,8 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
         raise shared.errors[0]
     summary = _summary(shared, mapper, loop, source, tracker, interval, compile_seconds, stream_seconds,
                        time.perf_counter() - wall0, interrupted, log)
+    if index is not None and {f.status for f in shared.frames} - {"given", "failed"}:  # poses were estimated
+        cfg = _score_at_stream_poses(run_dir, cfg, index, shared, summary)
     _write_outputs(run_dir, mapper, cfg, shared, summary)
     if interrupted:
         raise KeyboardInterrupt
@@ -508,12 +512,35 @@ def _summary(shared: _Shared, mapper: Mapper, loop: _MappingLoop, source, tracke
     }
 
 
+def _score_at_stream_poses(run_dir: Path, cfg: RunConfig, index, shared: _Shared, summary: dict) -> RunConfig:
+    """With estimated poses, write ``RUN/stream_transforms.json`` (the capture's frames at the poses
+    the stream gave them, held-out frames included, nerfstudio pointing at the original files) and
+    return ``cfg`` pointing at it, so ``voxfuse eval RUN`` scores the held-out frames at their
+    tracked poses, in the frame the map was built in (as a fit from ``voxfuse track``'s output is
+    scored). Frames without a pose (failed) or lost are left out of both splits."""
+    pose_of = {k: pose for k, _, pose in shared.poses}
+    status_of = {f.index: f.status for f in shared.frames}
+    usable = np.array([k in pose_of and status_of.get(k) != "lost" for k in range(index.n_frames)])
+    poses = np.stack([pose_of.get(k, np.eye(4)) for k in range(index.n_frames)])
+    kept = dataclasses.replace(index, splits={name: np.array([i for i in idx if usable[i]], np.int64)
+                                              for name, idx in index.splits.items()})
+    path = write_posed_transforms(run_dir / "stream_transforms.json", kept, index.source_files(), poses, index.downscale,
+                                  extra={"poses": f"estimated by voxfuse stream ({summary['poses']})",
+                                         "source_capture": str(cfg.capture)})
+    summary["scored_capture"] = path.name
+    summary["frames_left_out_of_scoring"] = int((~usable).sum())
+    out = RunConfig.from_dict(cfg.to_dict())
+    out.capture, out.format = str(path.resolve()), "nerfstudio"
+    (run_dir / "config.json").write_text(json.dumps(out.to_dict(), indent=2))
+    return out
+
+
 def _write_outputs(run_dir: Path, mapper: Mapper, cfg: RunConfig, shared: _Shared, summary: dict) -> None:
     if mapper.state is not None:
         save_checkpoint(run_dir, state_dict(mapper.state, cfg))
         (run_dir / "history.json").write_text(json.dumps(mapper.state.history or []))
     (run_dir / "stream_frames.json").write_text(json.dumps([f.to_dict() for f in shared.frames], indent=1))
     if shared.poses:
-        t, poses = zip(*shared.poses)
+        _, t, poses = zip(*shared.poses)
         write_tum_trajectory(run_dir / "stream_trajectory.txt", np.array(t), np.stack(poses))
     (run_dir / "stream_summary.json").write_text(json.dumps(summary, indent=2))
