@@ -99,3 +99,21 @@ def _torch_rgb(field, positions, ray_dirs, ray_ids):
 
     feat = trilinear(field.features, field._coords(positions))
     return torch.sigmoid(feat[:, :3] + field.mlp(feat, positional_encoding(ray_dirs, field.cfg.dir_freqs), ray_ids))
+
+
+def test_a_coarser_step_samples_half_as_often_and_keeps_the_view():
+    """``step_scale`` (the viewer's moving frames): twice the spacing, the same quadrature, so the
+    view stays close to the one at the field's own step."""
+    field = random_field()
+    pose = look_at_pose(np.array([0.3, -2.6, 0.8]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    rays = view_rays(np.array([70.0, 70.0, 24.0, 24.0]), pose, 48, 48)
+    occ = field.occupancy(1e-4)
+    bg = torch.ones(3)
+    fine = render_chunked(field, rays, occ, bg, RenderSettings(weight_threshold=1e-3))
+    coarse = render_chunked(field, rays, occ, bg, RenderSettings(weight_threshold=1e-3, step_scale=2.0))
+    n_fine, n_coarse = len(fine.weights), len(coarse.weights)
+    assert 0.4 * n_fine < n_coarse < 0.6 * n_fine, (n_fine, n_coarse)
+    assert (fine.opacity > 0.9).sum() > 100 and (fine.opacity < 0.1).sum() > 100  # object and background rays
+    torch.testing.assert_close(coarse.opacity, fine.opacity, atol=0.05, rtol=0)
+    psnr = -10 * torch.log10(((coarse.rgb - fine.rgb) ** 2).mean())
+    assert psnr > 30, float(psnr)

@@ -173,7 +173,10 @@ def rotate(a_from_b, vectors):
     """
     rot = a_from_b[..., :3, :3]
     if a_from_b.ndim == 2:
-        return vectors @ rot.T
+        rot_t = rot.T
+        if isinstance(rot_t, np.ndarray):  # a strided 3x3 view sends numpy's matmul down a slow loop
+            rot_t = np.ascontiguousarray(rot_t)  # (30 ms against 1 ms for 65536 vectors)
+        return vectors @ rot_t
     return (rot @ vectors[..., None])[..., 0]
 
 

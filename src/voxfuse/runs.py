@@ -94,6 +94,11 @@ class FittedScene:
             self._blocks = (self.occupancy, block_occupancy(self.occupancy))
         return self._blocks[1]
 
+    def with_settings(self, settings: RenderSettings) -> "FittedScene":
+        """The same scene rendered with other settings (sharing the cached empty-space blocks)."""
+        self.blocks()
+        return dataclasses.replace(self, settings=settings, _blocks=self._blocks)
+
     def render_rays(self, rays: Rays) -> RenderOutput:
         with torch.no_grad():
             background = self.background.rgb(rays.dirs)

@@ -44,9 +44,14 @@ class RadianceField(Protocol):
 
 @dataclass
 class RenderSettings:
+    """``weight_threshold``: samples of lower compositing weight are skipped (0 = keep all);
+    ``step_scale``: sample spacing in units of the field's own step (1 = as trained; the viewer's
+    moving frames take 2: half the samples, the same quadrature ``alpha = 1 - exp(-sigma step)``)."""
+
     near: float = 0.0
     far: float = 1e10
     weight_threshold: float = 1e-4
+    step_scale: float = 1.0
 
 
 def render_rays(
@@ -61,11 +66,12 @@ def render_rays(
     """Volume-render ``rays`` (see module doc). ``offsets`` jitter the sample lattice per ray;
     ``blocks`` is the occupancy's :func:`~voxfuse.rendering.sampling.block_occupancy` (computed when
     not given)."""
+    step = field.step * settings.step_scale
     if settings.weight_threshold > 0:
-        samples, _ = march_visible(rays, field.lo, field.hi, occupancy, field.step, field.density_grid(),
+        samples, _ = march_visible(rays, field.lo, field.hi, occupancy, step, field.density_grid(),
                                    settings.weight_threshold, settings.near, settings.far, offsets, blocks)
     else:
-        samples = march_rays(rays, field.lo, field.hi, occupancy, field.step, settings.near, settings.far, offsets, blocks)
+        samples = march_rays(rays, field.lo, field.hi, occupancy, step, settings.near, settings.far, offsets, blocks)
     sigma = field.sigma(samples.positions)
     rgb = field.rgb(samples.positions, rays.dirs, samples.ray_ids)
     return composite(samples, sigma, rgb, background)
@@ -91,8 +97,9 @@ def render_chunked(
             part = rays[s : s + chunk]
             bg = background[s : s + chunk] if per_ray else background
             if settings.weight_threshold > 0:
-                samples, alpha = march_visible(part, field.lo, field.hi, occupancy, field.step, field.density_grid(),
-                                               settings.weight_threshold, settings.near, settings.far, blocks=blocks)
+                samples, alpha = march_visible(part, field.lo, field.hi, occupancy, field.step * settings.step_scale,
+                                               field.density_grid(), settings.weight_threshold, settings.near,
+                                               settings.far, blocks=blocks)
                 rgb = field.rgb(samples.positions, part.dirs, samples.ray_ids)
                 outs.append(accumulate(samples, weights_from_alphas(samples, alpha), rgb, bg))
             else:

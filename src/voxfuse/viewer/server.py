@@ -51,6 +51,10 @@ BAND_RAYS = 16384
 #: than 1e-3 and 43 dB PSNR against the 1e-3 frame.
 FULL_WEIGHT_THRESHOLD = 1e-3
 MOVING_WEIGHT_THRESHOLD = 1e-2
+#: Moving frames also sample at twice the field's step (``RenderSettings.step_scale``): lego,
+#: 256x256, one thread, threshold 1e-2: 178 -> 125 ms a frame, 48.6 dB PSNR against the
+#: full-quality frame (43.9 dB at the field's own step; 3x: 105 ms, 44.7 dB).
+MOVING_STEP_SCALE = 2.0
 MAX_FRUSTA = 300
 
 
@@ -404,8 +408,9 @@ class Viewer:
         intr, pose, height, width = opencv_camera(position, wxyz, fov, aspect, side)
         t0 = time.perf_counter()
         threshold = FULL_WEIGHT_THRESHOLD if job.full else MOVING_WEIGHT_THRESHOLD
-        if scene.settings.weight_threshold < threshold:
-            scene = dataclasses.replace(scene, settings=dataclasses.replace(scene.settings, weight_threshold=threshold))
+        settings = dataclasses.replace(scene.settings, weight_threshold=max(threshold, scene.settings.weight_threshold),
+                                       step_scale=1.0 if job.full else MOVING_STEP_SCALE)
+        scene = scene.with_settings(settings)
         interrupted = (lambda: job.view.moved_at > job.started) if job.full else (lambda: False)
         out = render_in_bands(scene, intr, pose, height, width, interrupted=interrupted)
         if out is None:  # the camera moved: a moving frame comes next
