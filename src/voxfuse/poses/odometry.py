@@ -52,7 +52,10 @@ class OdometryConfig:
     iterations: tuple[int, ...] = (10, 5, 3)  # Gauss-Newton steps per pyramid level, coarse to fine
     voxel_size: float = 0.01  # TSDF voxel
     block_resolution: int = 8  # voxels per block side
-    block_count: int = 4000  # initial hash-map capacity (grows on the CPU)
+    # Initial hash-map capacity in blocks. It doubles when full, and each rehash stalls tracking
+    # (7-Scenes redkitchen at 1 cm: 161 ms at 4000 -> 8000 blocks, 377 ms at 8000 -> 16000; the
+    # 300 frames fill 9326 blocks). 16384 blocks of tsdf + weight cost about 50 MB more than 4000.
+    block_count: int = 16384
     trunc_voxels: float = 4.0  # TSDF truncation in voxels
     min_valid_pixels: int = 300  # fewer valid depth pixels: no alignment is tried
     min_points_per_level: int = 200  # the coarsest pyramid level keeps at least this many points
