@@ -4,9 +4,11 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from voxfuse.runs import load_run
 from voxfuse.training import trainer
 from voxfuse.training.config import preset
-from voxfuse.training.pose_refinement import GyroPrior, PoseCorrections, gauge_basis, gyro_rotation_loss, so3_exp, so3_log
+from voxfuse.training.pose_refinement import (GyroPrior, PoseCorrections, gauge_basis, gyro_rotation_loss, rig_alignment,
+                                              similarity, so3_exp, so3_log)
 
 
 def test_so3_exp_matches_scipy_and_log_inverts_it():
@@ -101,6 +103,36 @@ def test_corrections_start_at_the_given_poses_and_step_projects_the_gauge():
     torch.testing.assert_close(corr._gauge @ corr.xi.detach().reshape(-1), torch.zeros(7), atol=1e-6, rtol=0)
 
 
+def _rig_motion(poses: np.ndarray, deg: float, shift, scale: float) -> np.ndarray:
+    rot = Rotation.from_rotvec(np.radians(deg) * np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])).as_matrix()
+    out = poses.copy()
+    out[:, :3, :3] = rot @ poses[:, :3, :3]
+    out[:, :3, 3] = scale * poses[:, :3, 3] @ rot.T + np.asarray(shift)
+    return out
+
+
+def test_rig_alignment_recovers_a_rig_motion_also_for_collinear_centres():
+    poses = _poses()
+    for line in (False, True):
+        if line:
+            poses[:, :3, 3] = np.linspace(0, 1, len(poses))[:, None] * np.array([1.0, 2.0, 0.5])
+        moved = _rig_motion(poses, 6.0, [0.4, -0.3, 0.2], 1.05)
+        r, s, t = rig_alignment(torch.from_numpy(poses), torch.from_numpy(moved))
+        back = _rig_motion(poses, 0.0, [0, 0, 0], 1.0)
+        back[:, :3, :3] = r.numpy() @ poses[:, :3, :3]
+        back[:, :3, 3] = float(s) * poses[:, :3, 3] @ r.numpy().T + t.numpy()
+        np.testing.assert_allclose(back, moved, atol=1e-6)
+
+
+def test_similarity_of_an_alignment_moves_the_cameras_onto_the_target():
+    from voxfuse.camera import move_cameras
+
+    poses = _poses()
+    target = _rig_motion(poses, 7.0, [0.5, 0.1, -0.3], 0.9)
+    np.testing.assert_allclose(move_cameras(similarity(*rig_alignment(torch.from_numpy(poses), torch.from_numpy(target))),
+                                            poses), target, atol=1e-6)
+
+
 def test_omega_turns_the_camera_about_its_pivot_which_stays_put():
     poses = _poses()
     corr = PoseCorrections(poses, lr=0.01, centre=np.zeros(3))
@@ -166,6 +198,12 @@ def test_refinement_recovers_a_small_perturbation(tmp_path, tiny_capture):
     t_before = np.linalg.norm(noisy.world_from_cam[train, :3, 3] - tiny_capture.world_from_cam[train, :3, 3], axis=1)
     t_after = np.linalg.norm(refined[:, :3, 3] - tiny_capture.world_from_cam[train, :3, 3], axis=1)
     assert t_after.mean() < 0.7 * t_before.mean(), (t_before.mean(), t_after.mean())
+    # the written cameras are in the given frame: their best rig fit onto the given ones is the identity
+    r, s, t = rig_alignment(torch.from_numpy(refined), torch.from_numpy(noisy.world_from_cam[train]))
+    torch.testing.assert_close(r, torch.eye(3, dtype=torch.float64), atol=1e-5, rtol=0)
+    assert abs(float(s) - 1) < 1e-5 and float(t.norm()) < 1e-5
+    scene, _, _ = load_run(tmp_path / "run")
+    assert scene.world_from_field is not None and scene.world_from_field.shape == (4, 4)
 
 
 def test_cli_writes_refined_transforms_that_load_back(tmp_path, nerfstudio_dir):

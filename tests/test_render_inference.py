@@ -3,6 +3,8 @@ lookup + first decoder layer against the lookup and ``nn.Linear``, the field's c
 gradients against the training path, weights from opacities against ``composite_weights``, and a
 rendered view against the training path's steps."""
 
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -117,3 +119,30 @@ def test_a_coarser_step_samples_half_as_often_and_keeps_the_view():
     torch.testing.assert_close(coarse.opacity, fine.opacity, atol=0.05, rtol=0)
     psnr = -10 * torch.log10(((coarse.rgb - fine.rgb) ** 2).mean())
     assert psnr > 30, float(psnr)
+
+
+def test_a_scene_in_its_own_frame_renders_world_cameras_moved_into_it():
+    """``world_from_field`` (refined poses aligned back onto the given ones): a world camera renders
+    what the field-frame camera it maps to renders, with depths in world units; points map both ways."""
+    from scipy.spatial.transform import Rotation
+
+    from voxfuse.camera import move_cameras
+    from voxfuse.runs import Background, FittedScene
+
+    field = random_field()
+    scene = FittedScene(field, Background(torch.ones(3), False), field.occupancy(1e-4), RenderSettings(weight_threshold=1e-3))
+    world_from_field = np.eye(4)
+    world_from_field[:3, :3] = 1.25 * Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    world_from_field[:3, 3] = [0.3, -0.1, 0.2]
+    moved = dataclasses.replace(scene, world_from_field=world_from_field)
+    k = np.array([70.0, 70.0, 24.0, 24.0])
+    cam_field = look_at_pose(np.array([0.3, -2.6, 0.8]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    cam_world = move_cameras(world_from_field, cam_field)
+    rgb_f, z_f, a_f = scene.render_view(k, cam_field, 48, 48)
+    rgb_w, z_w, a_w = moved.render_view(k, cam_world, 48, 48)
+    np.testing.assert_allclose(rgb_w, rgb_f, atol=1e-4)
+    np.testing.assert_allclose(a_w, a_f, atol=1e-4)
+    assert (z_f > 0).sum() > 100
+    np.testing.assert_allclose(z_w, 1.25 * z_f, rtol=1e-4, atol=1e-4)
+    pts = np.random.default_rng(0).normal(size=(10, 3))
+    np.testing.assert_allclose(moved.field_points(moved.world_points(pts)), pts, atol=1e-9)

@@ -191,6 +191,21 @@ def transform_points(a_from_b, points):
     return rotate(a_from_b, points) + a_from_b[..., :3, 3]
 
 
+def move_cameras(a_from_b, world_from_cam) -> np.ndarray:
+    """Cameras ``[..., 4, 4]`` moved by the similarity ``a_from_b = [[s R, t], [0, 1]]`` (numpy):
+    rotations ``R R_f``, centres ``s R t_f + t``; the cameras stay rigid (the scale moves centres).
+
+    Example: ``a_from_b`` a scaling by 2 maps a camera at ``(1, 0, 0)`` to ``(2, 0, 0)`` with the same
+    rotation.
+    """
+    a_from_b = np.asarray(a_from_b, np.float64)
+    scale = np.cbrt(np.linalg.det(a_from_b[:3, :3]))
+    out = np.array(world_from_cam, np.float64, copy=True)
+    out[..., :3, :3] = (a_from_b[:3, :3] / scale) @ out[..., :3, :3]
+    out[..., :3, 3] = out[..., :3, 3] @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+    return out
+
+
 def invert_pose(a_from_b):
     """``b_from_a`` of a rigid pose ``[..., 4, 4]`` (numpy or torch): ``[R^T, -R^T t; 0, 1]``.
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .camera import view_rays
+from .camera import move_cameras, transform_points, view_rays
 from .errors import VoxfuseError
 from .fields.voxel_field import VoxelField
 from .rendering.render import RenderSettings, render_chunked
@@ -86,6 +86,10 @@ class FittedScene:
     background: Background
     occupancy: np.ndarray
     settings: RenderSettings
+    #: ``[[s R, t], [0, 1]]`` from the field's frame to the capture's world frame, or None (the same
+    #: frame). Set by ``train --refine-poses`` (its refined cameras aligned back onto the given ones);
+    #: cameras and points in world coordinates are mapped into the field's frame when rendered.
+    world_from_field: np.ndarray | None = None
     _blocks: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def blocks(self) -> np.ndarray:
@@ -104,13 +108,28 @@ class FittedScene:
             background = self.background.rgb(rays.dirs)
         return render_chunked(self.field, rays, self.occupancy, background, self.settings, blocks=self.blocks())
 
+    def field_points(self, points: np.ndarray) -> np.ndarray:
+        """World points ``[..., 3]`` in the field's frame."""
+        if self.world_from_field is None:
+            return points
+        return transform_points(np.linalg.inv(self.world_from_field), points)
+
+    def world_points(self, points: np.ndarray) -> np.ndarray:
+        """Field-frame points ``[..., 3]`` in world coordinates."""
+        return points if self.world_from_field is None else transform_points(self.world_from_field, points)
+
     def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None):
-        """Render one camera: rgb ``[H, W, 3]``, z-depth ``[H, W]`` (of the visible surface,
-        ``sum w t / sum w`` converted to z; 0 where opacity < 0.5) and opacity ``[H, W]``."""
+        """Render one camera (``world_from_cam`` in the capture's world frame): rgb ``[H, W, 3]``,
+        z-depth ``[H, W]`` in world units (of the visible surface, ``sum w t / sum w`` converted to z;
+        0 where opacity < 0.5) and opacity ``[H, W]``."""
+        unit = 1.0  # field units per world unit
+        if self.world_from_field is not None:
+            world_from_cam = move_cameras(np.linalg.inv(self.world_from_field), world_from_cam)
+            unit = 1.0 / float(np.cbrt(np.linalg.det(self.world_from_field[:3, :3])))
         rays = view_rays(intrinsics, world_from_cam, height, width, distortion)
         out = self.render_rays(rays)
         opacity = out.opacity.numpy()
-        t = out.depth.numpy() / np.maximum(opacity, 1e-6)
+        t = out.depth.numpy() / np.maximum(opacity, 1e-6) / unit
         z = np.where(opacity >= 0.5, t * rays.dir_z_cam.numpy(), 0.0)
         return (
             out.rgb.numpy().reshape(height, width, 3),
@@ -126,7 +145,7 @@ def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
     field = VoxelField.from_state(cfg.grid, state["field"])
     bg = Background(state["background"]["logits"], state["background"]["learned"])
     settings = RenderSettings(weight_threshold=cfg.train.render_weight_threshold)
-    return FittedScene(field, bg, state["occupancy"], settings), cfg, state
+    return FittedScene(field, bg, state["occupancy"], settings, state.get("world_from_field")), cfg, state
 
 
 def capture_of_run(cfg: RunConfig) -> Capture:

@@ -48,7 +48,8 @@ def alpha_grid(scene: FittedScene, resolution: int) -> tuple[np.ndarray, np.ndar
 
 def extract_mesh(scene: FittedScene, resolution: int = 256, level: float | None = None) -> trimesh.Trimesh:
     """Marching cubes on the opacity lattice at ``level``; vertex colours from the field seen along
-    the inward normal (a camera looking at the surface from outside)."""
+    the inward normal (a camera looking at the surface from outside). Vertices in world coordinates
+    (``scene.world_points``)."""
     level = DEFAULT_LEVEL if level is None else level
     alpha, origin, spacing = alpha_grid(scene, resolution)
     if not (alpha.min() < level < alpha.max()):
@@ -65,7 +66,8 @@ def extract_mesh(scene: FittedScene, resolution: int = 256, level: float | None 
             pos = torch.from_numpy(verts[s : s + CHUNK].astype(np.float32))
             dirs = torch.from_numpy(inward[s : s + CHUNK].astype(np.float32))
             colors[s : s + CHUNK] = scene.field.rgb(pos, dirs, torch.arange(len(pos))).numpy()
-    return trimesh.Trimesh(verts, faces[:, ::-1], vertex_colors=(colors * 255).astype(np.uint8), process=False)
+    return trimesh.Trimesh(scene.world_points(verts), faces[:, ::-1], vertex_colors=(colors * 255).astype(np.uint8),
+                           process=False)
 
 
 def rendered_points(scene: FittedScene, capture: Capture, indices, max_points: int = 1_000_000) -> trimesh.PointCloud:
@@ -87,10 +89,10 @@ def rendered_points(scene: FittedScene, capture: Capture, indices, max_points: i
 
 
 def occupancy_on_grid(scene: FittedScene, lo: np.ndarray, scale: float, n: int, level: float | None = None) -> np.ndarray:
-    """Occupancy ``[n, n, n]`` in the binvox convention (cube from ``lo`` with side ``scale``): a voxel
-    is occupied when the field's opacity at its centre reaches ``level``."""
+    """Occupancy ``[n, n, n]`` in the binvox convention (cube from ``lo`` with side ``scale``, world
+    coordinates): a voxel is occupied when the field's opacity at its centre reaches ``level``."""
     level = DEFAULT_LEVEL if level is None else level
     axes = [lo_a + (np.arange(n) + 0.5) * scale / n for lo_a in np.asarray(lo, np.float64)]
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    pts = scene.field_points(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
     return (voxel_alpha(scene, _sigma_at(scene, pts)) >= level).reshape(n, n, n)
 

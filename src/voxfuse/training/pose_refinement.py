@@ -22,10 +22,18 @@ image, and without depth by one scaling too, so these motions are removed from t
 after every step: to first order, a rotation ``w`` of everything about the mean camera centre
 ``c`` changes frame ``f`` by ``(w, w x (p_f - c) / d_f)``, a translation ``v`` by ``(0, v / d_f)``
 and a scaling by ``1 + s`` about ``c`` by ``(0, s (t_f - c) / d_f)``; these seven directions are
-projected out of the stacked corrections. The refined cameras therefore stay in the given world
-frame at the given scale, and held-out cameras (which keep their given poses) still line up with
-the field. (Measured on lego without depth: with the scaling left free, the cameras drifted 2 %
-outwards together in 600 iterations.)
+projected out of the stacked corrections, which keeps the refined cameras from drifting as a rig.
+That projection fixes the gauge in the corrections' own metric, where a camera's 3 deg turn about
+its centre is a large ``u``; it is not the best rigid fit of the refined cameras onto the given
+ones (measured on lego, 3 deg / 5 cm, 180 s: that fit was a 0.44 deg turn and 15 mm, while the
+perturbation itself averages to 0.13 deg / 4 mm). So at the end of a fit :func:`rig_alignment` of
+the refined training cameras onto the given ones is the run's ``world_from_field``: the refined
+cameras are written in the given frame, and held-out cameras (which keep their given poses) are
+mapped into the field's frame by its inverse when rendered (``runs.FittedScene``), which is
+"aligning back onto the input" (lego: test PSNR at the given test poses 23.9 -> 29.1 dB). Fitting
+an exact rigid re-alignment after every step instead (tried) made the corrections drift (tiny
+scene: 2 -> 16 deg). (Measured on lego without depth: with the scaling left free, the cameras
+drifted 2 % outwards together in 600 iterations.)
 
 **IMU.** Where the capture has a gyroscope, ``gyro_rotation_loss`` keeps the relative rotation of
 consecutive training frames ``R_i'^T R_j'`` close to the preintegrated gyroscope's
@@ -93,6 +101,35 @@ def gauge_basis(centres: np.ndarray, pivot: np.ndarray | None = None, dist: np.n
     g[6, :, 3:] = (centres - c) / dist[:, None]  # scaling about the centroid
     _, sv, vt = np.linalg.svd(g.reshape(7, -1), full_matrices=False)
     return vt[sv > 1e-9 * sv.max()]
+
+
+def rig_alignment(poses: torch.Tensor, given: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The motion ``x -> s R x + t`` of the whole rig that best maps cameras ``poses`` onto ``given``
+    (both ``[F, 4, 4]`` world_from_cam). ``R`` maximises ``tr(R^T M)`` with ``M = sum_f (g_f - g)(c_f -
+    c)^T + lam sum_f R_given,f R_f^T`` (Umeyama on the centres ``c_f``; the orientations, weighted by
+    ``lam = 1e-3`` of the centres' spread, only decide what the centres leave open: centres on one
+    line or one point); then ``s`` and ``t`` by least squares on the centres (``s = 1`` when they
+    coincide). Returns ``(R [3, 3], s [], t [3])``."""
+    c, g = poses[:, :3, 3], given[:, :3, 3]
+    dc, dg = c - c.mean(0), g - g.mean(0)
+    spread = float((dg * dg).sum()) / len(g)
+    m = dg.T @ dc + 1e-3 * max(spread, 1e-12) * (given[:, :3, :3] @ poses[:, :3, :3].transpose(1, 2)).sum(0)
+    u, _, vt = torch.linalg.svd(m)
+    fix = torch.ones(3, dtype=m.dtype)
+    fix[2] = torch.sign(torch.linalg.det(u @ vt))
+    rot = u @ torch.diag(fix) @ vt
+    dcr = dc @ rot.T
+    norm = (dcr * dcr).sum()
+    scale = (dcr * dg).sum() / norm if norm > 1e-12 * max(1.0, float((dg * dg).sum())) else torch.ones((), dtype=m.dtype)
+    return rot, scale, g.mean(0) - scale * (c.mean(0) @ rot.T)
+
+
+def similarity(rot: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> np.ndarray:
+    """``[[s R, t], [0, 1]]`` (float64 4x4) of a :func:`rig_alignment`."""
+    out = np.eye(4)
+    out[:3, :3] = float(scale) * rot.double().numpy()
+    out[:3, 3] = shift.double().numpy()
+    return out
 
 
 class GyroPrior:
@@ -171,6 +208,12 @@ class PoseCorrections:
         with torch.no_grad():
             flat = self.xi.reshape(-1)
             flat -= self._gauge.T @ (self._gauge @ flat)
+
+    def world_from_field(self) -> np.ndarray:
+        """:func:`similarity` of :func:`rig_alignment` of the corrected cameras onto the given ones:
+        the map from the field's frame (where the corrected cameras live) to the given world frame."""
+        with torch.no_grad():
+            return similarity(*rig_alignment(self.poses().double(), self.given.double()))
 
     def refined(self) -> np.ndarray:
         with torch.no_grad():

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..camera import move_cameras
 from ..conventions import t_from_z, z_from_t
 from ..errors import VoxfuseError
 from ..fields.bounds import depth_points, scene_bounds
@@ -159,6 +160,7 @@ def state_dict(state: TrainState, cfg: RunConfig) -> dict:
         "notes": state.notes,
         "poses": None if state.poses is None else state.poses.state(),
         "appearance": None if state.appearance is None else state.appearance.state(),
+        "world_from_field": s.world_from_field,
     }
 
 
@@ -166,7 +168,7 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
     field = VoxelField.from_state(cfg.grid, saved["field"])
     bg = Background(saved["background"]["logits"].clone().requires_grad_(saved["background"]["learned"]), saved["background"]["learned"])
     threshold = cfg.train.weight_threshold if saved["grown"] else 0.0
-    scene = FittedScene(field, bg, saved["occupancy"], RenderSettings(weight_threshold=threshold))
+    scene = FittedScene(field, bg, saved["occupancy"], RenderSettings(weight_threshold=threshold), saved.get("world_from_field"))
     opt_d, opt_f = _grid_optimisers(cfg, field)
     opt_d.load_state(saved["opt_density"])
     opt_f.load_state(saved["opt_features"])
@@ -441,6 +443,8 @@ def fit(
     bar.n = 1000
     bar.close()
     writer.close()
+    if state.poses is not None:  # align the refined rig back onto the given cameras (pose_refinement's doc)
+        state.scene.world_from_field = state.poses.world_from_field()
     save_checkpoint(run_dir, state_dict(state, cfg))
     if state.grown < len(t.grow_at) and state.it > 0:
         state.notes.append(f"the budget ended after {state.grown} of {len(t.grow_at)} growths ({state.it} iterations): "
@@ -451,7 +455,8 @@ def fit(
     if health["collapsed"]:
         state.notes.append("the field collapsed: " + "; ".join(health["reasons"]))
     if state.poses is not None:
-        write_refined_transforms(capture, cfg, state.poses.refined(), run_dir / "refined_transforms.json")
+        refined = move_cameras(state.scene.world_from_field, state.poses.refined())
+        write_refined_transforms(capture, cfg, refined, run_dir / "refined_transforms.json")
     summary = {
         "iterations": state.it,
         "train_seconds": round(state.seconds, 2),
