@@ -63,6 +63,8 @@ def main() -> None:
     p.add_argument("--budget", type=float, default=180, help="seconds per fit")
     p.add_argument("--iters", type=int, help="an iteration budget per fit instead of --budget (repeatable under load)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fits", nargs="+", default=["true", "perturbed", "refined"], choices=["true", "perturbed", "refined"],
+                   help="which of the three fits to run (the others are left out of the JSON)")
     args = p.parse_args()
     data = require(SHARED_DATA / "nerf_synthetic_lego_400")
     cap = load_capture(data, downscale=4)
@@ -78,11 +80,14 @@ def main() -> None:
     rows = {"perturbation": pose_errors(noisy[train], given[train])}
     ds = ["--downscale", "4"]
     budget = ["--iters", str(args.iters)] if args.iters else ["--max-seconds", str(args.budget)]
-    rows["true_poses"] = fit_and_eval(root / "true", root / "run_true", budget, ds)
-    rows["perturbed"] = fit_and_eval(root / "perturbed", root / "run_perturbed", budget, ds)
-    rows["refined"] = fit_and_eval(root / "perturbed", root / "run_refined", budget, ds + ["--refine-poses"])
-    refined = load_capture(root / "run_refined" / "refined_transforms.json", downscale=4).world_from_cam
-    rows["refined_pose_errors"] = pose_errors(refined[train], given[train])
+    if "true" in args.fits:
+        rows["true_poses"] = fit_and_eval(root / "true", root / "run_true", budget, ds)
+    if "perturbed" in args.fits:
+        rows["perturbed"] = fit_and_eval(root / "perturbed", root / "run_perturbed", budget, ds)
+    if "refined" in args.fits:
+        rows["refined"] = fit_and_eval(root / "perturbed", root / "run_refined", budget, ds + ["--refine-poses"])
+        refined = load_capture(root / "run_refined" / "refined_transforms.json", downscale=4).world_from_cam
+        rows["refined_pose_errors"] = pose_errors(refined[train], given[train])
     print(json.dumps(rows, indent=2))
     write_json(args.out / "refine_poses.json", {"benchmark": "refine_poses_lego_100px", "budget": budget,
                                                 "machine": machine(), "results": rows})
