@@ -59,6 +59,11 @@ def box_shape(lo: np.ndarray, hi: np.ndarray, n_voxels: int) -> tuple[tuple[int,
 class VoxelField:
     """Grids (as channels-last tensors) plus the decoder; gradients for the grids go to sinks."""
 
+    kind = "dense"
+    #: ``(links, vertex_of_row)`` of a sparse grid (:class:`~voxfuse.fields.sparse_field.SparseVoxelField`);
+    #: None: the grids are dense ``[X, Y, Z, C]`` arrays.
+    lattice = None
+
     def __init__(
         self, cfg: GridConfig, lo, hi, density: torch.Tensor, features: torch.Tensor, mlp: nn.Module,
         density_unit: float | None = None,
@@ -155,8 +160,13 @@ class VoxelField:
     def sigma(self, positions: torch.Tensor) -> torch.Tensor:
         """Density per scene unit at ``[n, 3]`` points -> ``[n]``."""
         sink = self.density_sink if torch.is_grad_enabled() else None
-        raw = trilinear(self.density, self._coords(positions), sink)[:, 0]
+        raw = self._lookup(self.density, self._coords(positions), sink)[:, 0]
         return nn.functional.softplus(raw + self.shift) / self.density_unit
+
+    def _lookup(self, grid: torch.Tensor, coords: torch.Tensor, sink: GradSink | None, channels: int | None = None) -> torch.Tensor:
+        """Trilinear lookup of one of the field's grids at vertex coordinates (the one place a
+        grid's storage is read; the sparse field overrides it)."""
+        return trilinear(grid, coords, sink, channels)
 
     def density_grid(self) -> DensityGrid:
         """The density as :class:`DensityGrid` (a view, no copy) for the visibility-aware sampler."""
@@ -167,11 +177,11 @@ class VoxelField:
         ``ray_dirs[ray_ids[i]]`` (directions are per ray, ``[n_rays, 3]``) -> ``[n, 3]``."""
         sink = self.feature_sink if torch.is_grad_enabled() else None
         if not self.use_decoder:
-            return torch.sigmoid(trilinear(self.features, self._coords(positions), sink, channels=3))
+            return torch.sigmoid(self._lookup(self.features, self._coords(positions), sink, channels=3))
         dir_enc = positional_encoding(ray_dirs, self.cfg.dir_freqs)
         if sink is None:
             return self._rgb_no_grad(positions, dir_enc, ray_ids)
-        feat = trilinear(self.features, self._coords(positions), sink)
+        feat = self._lookup(self.features, self._coords(positions), sink)
         return torch.sigmoid(feat[:, :3] + self.mlp(feat, dir_enc, ray_ids))
 
     def _rgb_no_grad(self, positions: torch.Tensor, dir_enc: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
@@ -181,14 +191,18 @@ class VoxelField:
         coords = np.ascontiguousarray(self._coords(positions).numpy(), dtype=np.float32)
         h = scratch.get("decoder_first_layer", (n, first.out_features))  # consumed here, never returned
         base = np.empty((n, 3), np.float32)
-        kernels.trilinear_linear_relu(
-            self.features.detach().numpy(), coords, np.ascontiguousarray(first.weight.detach().numpy().T), first.bias.detach().numpy(),
+        self._lookup_linear_relu(
+            coords, np.ascontiguousarray(first.weight.detach().numpy().T), first.bias.detach().numpy(),
             np.ascontiguousarray(self.mlp.dir_in(dir_enc).numpy()), ray_ids.numpy(), h, base,
         )
         h, rgb = torch.from_numpy(h), torch.from_numpy(base)
         for s in range(0, n, TAIL_CHUNK):  # cache-sized pieces: measured 1.3x faster than one piece
             rgb[s : s + TAIL_CHUNK] = torch.sigmoid(rgb[s : s + TAIL_CHUNK] + self.mlp.tail(h[s : s + TAIL_CHUNK]))
         return rgb
+
+    def _lookup_linear_relu(self, coords, weight_t, bias, row_term, rows, out, first3) -> None:
+        """:func:`~voxfuse.rendering.kernels.trilinear_linear_relu` on the feature grid."""
+        kernels.trilinear_linear_relu(self.features.detach().numpy(), coords, weight_t, bias, row_term, rows, out, first3)
 
     def occupancy(self, alpha_threshold: float) -> np.ndarray:
         """Cells ``[X-1, Y-1, Z-1]`` where some vertex has step opacity above the threshold.

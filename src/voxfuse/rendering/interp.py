@@ -12,16 +12,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from . import kernels
+from . import kernels, sparse_kernels
 
 
 class GradSink:
     """A persistent gradient buffer for one grid plus a mask of the vertices written since the last
-    optimiser step."""
+    optimiser step: for a dense ``[X, Y, Z, C]`` grid the mask is ``[X, Y, Z]``, for the rows
+    ``[N + 1, C]`` of a sparse grid it is ``[N + 1]`` (one entry per row)."""
 
     def __init__(self, shape: tuple[int, ...], dtype=np.float32):
         self.grad = np.zeros(shape, dtype)
-        self.touched = np.zeros(shape[:3], np.uint8)
+        self.touched = np.zeros(shape[:-1], np.uint8)
 
     def rows(self) -> np.ndarray:
         """Flat indices of touched vertices (and clear the mask)."""
@@ -107,3 +108,59 @@ def trilinear(
     if sink is not None and not grid.requires_grad:
         grid = grid.detach().requires_grad_(True)
     return _Trilinear.apply(grid, coords, sink, channels)
+
+
+def densify(links: torch.Tensor, data: torch.Tensor) -> torch.Tensor:
+    """The dense ``[X, Y, Z, C]`` grid of a sparse one: ``grid[i, j, k] = data[links[i, j, k]]``
+    (unallocated vertices take the empty row). The reference for the sparse kernels."""
+    return data[links.long()]
+
+
+class _SparseTrilinear(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, data: torch.Tensor, coords: torch.Tensor, links: np.ndarray, sink: GradSink | None, channels: int):
+        d = data.detach().numpy()
+        c = np.ascontiguousarray(coords.detach().numpy(), dtype=d.dtype)
+        out = np.empty((c.shape[0], channels), d.dtype)
+        sparse_kernels.trilinear_forward(links, d, c, out)
+        ctx.sink, ctx.links, ctx.data_shape = sink, links, d.shape
+        ctx.data = d if coords.requires_grad else None
+        ctx.coords_dtype = coords.dtype
+        ctx.save_for_backward(torch.from_numpy(c))
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        (coords,) = ctx.saved_tensors
+        go = np.ascontiguousarray(grad_out.numpy())
+        c = coords.numpy()
+        grad_coords = None
+        if ctx.data is not None and ctx.needs_input_grad[1]:
+            gc = np.empty_like(c)
+            sparse_kernels.trilinear_backward_coords(ctx.links, ctx.data, c, go.astype(ctx.data.dtype, copy=False), gc)
+            grad_coords = torch.from_numpy(gc).to(ctx.coords_dtype)
+        if ctx.sink is not None:
+            sparse_kernels.trilinear_backward(go.astype(ctx.sink.grad.dtype, copy=False), c, ctx.links, ctx.sink.grad, ctx.sink.touched)
+            return None, grad_coords, None, None, None
+        if not ctx.needs_input_grad[0]:
+            return None, grad_coords, None, None, None
+        rows = np.zeros(ctx.data_shape, go.dtype)
+        touched = np.zeros(ctx.data_shape[:1], np.uint8)
+        sparse_kernels.trilinear_backward(go, c, ctx.links, rows, touched)
+        return torch.from_numpy(rows), grad_coords, None, None, None
+
+
+def sparse_trilinear(
+    links: np.ndarray, data: torch.Tensor, coords: torch.Tensor, sink: GradSink | None = None, channels: int | None = None
+) -> torch.Tensor:
+    """:func:`trilinear` of the sparse grid ``(links, data)`` (int32 ``[X, Y, Z]`` rows into ``[N + 1,
+    C]``, the last row the empty one; see :mod:`voxfuse.rendering.sparse_kernels`): equal to
+    ``trilinear(densify(links, data), coords)``, its gradient going to the rows (never to the
+    empty row), into ``sink`` when given."""
+    channels = data.shape[-1] if channels is None else channels
+    if not data.requires_grad and sink is None and not coords.requires_grad:
+        with torch.no_grad():
+            return _SparseTrilinear.apply(data, coords, links, None, channels)
+    if sink is not None and not data.requires_grad:
+        data = data.detach().requires_grad_(True)
+    return _SparseTrilinear.apply(data, coords, links, sink, channels)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..types import Rays, Samples
-from . import kernels
+from . import kernels, sparse_kernels
 from .scratch import scratch
 
 BLOCK_SHIFT = 4  # empty-space blocks of 2^4 = 16 cells per axis are skipped in one step (fastest of 4, 8, 16 on lego)
@@ -31,11 +31,12 @@ class DensityGrid:
     """A density defined on a vertex grid: ``sigma(x) = softplus(trilinear(raw, (x - lo) / voxel_size)
     + shift) / unit`` (per scene unit). Fields that have one let the sampler skip invisible samples."""
 
-    raw: np.ndarray  # float32 [X, Y, Z]
+    raw: np.ndarray  # float32 [X, Y, Z]; for a sparse grid the rows [N + 1] (last: the empty row)
     lo: np.ndarray
     voxel_size: float
     shift: float
     unit: float
+    links: np.ndarray | None = None  # int32 [X, Y, Z] rows of raw per vertex (sparse grids only)
 
 
 def block_occupancy(occupancy: np.ndarray) -> np.ndarray:
@@ -117,11 +118,13 @@ def march_visible(
     buffer_t = scratch.get("march_t", (len(rays), max_per_ray))
     buffer_alpha = scratch.get("march_alpha", (len(rays), max_per_ray))
     counts = np.empty(len(rays), np.int64)
-    kernels.march_visible(
-        *args, np.ascontiguousarray(density.raw, dtype=np.float32), np.asarray(density.lo, np.float64),
-        float(density.voxel_size), float(density.shift), float(density.unit), float(weight_threshold),
-        buffer_t, buffer_alpha, counts,
-    )
+    tail = (np.ascontiguousarray(density.raw, dtype=np.float32), np.asarray(density.lo, np.float64),
+            float(density.voxel_size), float(density.shift), float(density.unit), float(weight_threshold),
+            buffer_t, buffer_alpha, counts)
+    if density.links is None:
+        kernels.march_visible(*args, *tail)
+    else:
+        sparse_kernels.march_visible(*args, density.links, *tail)
     starts = np.zeros(len(rays), np.int64)
     np.cumsum(counts[:-1], out=starts[1:])
     t = np.empty(int(counts.sum()), np.float32)

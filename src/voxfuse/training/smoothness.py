@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..rendering import kernels
+from ..rendering import kernels, sparse_kernels
 from ..rendering.interp import GradSink
 from ..rendering.scratch import scratch
 
@@ -28,13 +28,18 @@ def total_variation(grid: torch.Tensor) -> torch.Tensor:
     return 0.5 * sum((grid.diff(dim=axis) ** 2).sum() for axis in range(3))
 
 
-def smooth_touched(grid: torch.Tensor, sink: GradSink, rate: float) -> None:
+def smooth_touched(grid: torch.Tensor, sink: GradSink, rate: float, lattice: tuple | None = None) -> None:
     """``G[v] -= rate * dTV/dG[v]`` in place at the vertices the sink marks as touched (the mask is
-    left for the optimiser). ``rate`` must lie in ``[0, 1/6)``: larger explicit steps diverge."""
+    left for the optimiser). ``rate`` must lie in ``[0, 1/6)``: larger explicit steps diverge.
+    ``lattice`` is a sparse grid's ``(links, vertex_of_row)`` (``grid`` then holds its rows; the TV
+    is that of the allocated vertices, :func:`voxfuse.rendering.sparse_kernels.smoothness_step_rows`)."""
     if rate <= 0:
         return
     if rate >= STABLE_RATE:
         raise ValueError(f"smoothness rate {rate} is unstable: it must be below 1/6")
     rows = np.flatnonzero(sink.touched)
     step = scratch.get("smoothness_step", (rows.shape[0], grid.shape[-1]))
-    kernels.smoothness_step_rows(grid.detach().numpy(), rows, np.float32(rate), step)
+    if lattice is None:
+        kernels.smoothness_step_rows(grid.detach().numpy(), rows, np.float32(rate), step)
+    else:
+        sparse_kernels.smoothness_step_rows(lattice[0], lattice[1], grid.detach().numpy(), rows, np.float32(rate), step)

@@ -299,8 +299,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     state.opt_dense.zero_grad(set_to_none=True)
     loss.backward()
     if state.grown:
-        smooth_touched(scene.field.density, scene.field.density_sink, t.tv_density * lr_scale)
-        smooth_touched(scene.field.features, scene.field.feature_sink, t.tv_features * lr_scale)
+        smooth_touched(scene.field.density, scene.field.density_sink, t.tv_density * lr_scale, scene.field.lattice)
+        smooth_touched(scene.field.features, scene.field.feature_sink, t.tv_features * lr_scale, scene.field.lattice)
     state.opt_density.step(lr_scale)
     state.opt_features.step(lr_scale)
     for group in state.opt_dense.param_groups:
