@@ -17,6 +17,7 @@ import torch
 
 from .camera import view_rays
 from .errors import VoxfuseError
+from .fields.sparse_field import field_from_state
 from .fields.voxel_field import VoxelField
 from .rendering.render import RenderSettings, render_chunked
 from .rendering.sampling import block_occupancy
@@ -118,7 +119,7 @@ def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
     """Load the latest checkpoint of a run folder: the scene, its config and the raw state."""
     state = load_checkpoint(run_dir)
     cfg = RunConfig.from_dict(state["config"])
-    field = VoxelField.from_state(cfg.grid, state["field"])
+    field = field_from_state(cfg.grid, state["field"])
     bg = Background(state["background"]["logits"], state["background"]["learned"])
     settings = RenderSettings(weight_threshold=cfg.train.render_weight_threshold)
     return FittedScene(field, bg, state["occupancy"], settings), cfg, state

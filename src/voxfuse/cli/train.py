@@ -53,6 +53,15 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--bbox", type=options.finite(), nargs=6, action=options.Box,
                    metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="scene box in world units, each MIN below its MAX (default: from depth or cameras)")
+    p.add_argument("--grid", choices=["dense", "sparse"],
+                   help="the grid after the last growth: dense over the box (the default) or sparse, allocated only "
+                   "within --band-voxels cells of the surfaces the depth measured (or of the occupied cells, without "
+                   "depth) at --voxel-size")
+    p.add_argument("--voxel-size", type=options.positive(), metavar="M",
+                   help="voxel of the sparse grid in scene units (metres for rooms; default: that of the dense grid)")
+    p.add_argument("--band-voxels", type=options.count(0), metavar="K",
+                   help="the sparse grid holds vertices within K cells of a measured surface (default %d)"
+                   % RunConfig().grid.band_voxels)
     p.add_argument("--background", choices=["auto", "white", "black", "learned", "env"],
                    help="colour behind the scene (auto: the capture's own, e.g. white for Blender, else learned: one "
                    "colour; env: a learned colour per direction, for real captures whose scenery is outside the box)")
@@ -131,6 +140,16 @@ def resolve_config(args) -> RunConfig:
         raise VoxfuseError("--iters 0 without --prior would write an empty field; 0 iterations is for a prior's "
                            "prediction alone (--prior PRIOR)")
     cfg.train = dataclasses.replace(cfg.train, **train)
+    grid = {}
+    if args.grid is not None:
+        grid["kind"] = args.grid
+    if args.voxel_size is not None:
+        grid["voxel_size"] = args.voxel_size
+    if args.band_voxels is not None:
+        grid["band_voxels"] = args.band_voxels
+    if grid.get("kind", cfg.grid.kind) != "sparse" and (args.voxel_size is not None or args.band_voxels is not None):
+        raise VoxfuseError("--voxel-size and --band-voxels set the sparse grid; add --grid sparse")
+    cfg.grid = dataclasses.replace(cfg.grid, **grid)
     cfg.capture = str(args.capture.resolve())
     cfg.format = args.format
     cfg.downscale = args.downscale or 1
@@ -147,7 +166,11 @@ def _capture_key(path: str) -> Path:
 
 
 def _preset_of(cfg: RunConfig) -> str:
-    return next((name for name in PRESETS if preset(name).grid == cfg.grid), "a grid of no preset (e.g. a prior's)")
+    own = dataclasses.replace(cfg.grid, **SPARSE_DEFAULTS)  # --grid, --voxel-size, --band-voxels are their own options
+    return next((name for name in PRESETS if preset(name).grid == own), "a grid of no preset (e.g. a prior's)")
+
+
+SPARSE_DEFAULTS = {k: getattr(RunConfig().grid, k) for k in ("kind", "voxel_size", "band_voxels")}
 
 
 #: What shapes a run, as (option, whether the user gave it, its value in a RunConfig): ``--resume``
@@ -160,6 +183,9 @@ RUN_SHAPE = [
     ("--skip-missing", lambda a: a.skip_missing, lambda c: c.skip_missing),
     ("--preset", lambda a: a.preset, _preset_of),
     ("--bbox", lambda a: a.bbox, lambda c: c.bbox),
+    ("--grid", lambda a: a.grid, lambda c: c.grid.kind),
+    ("--voxel-size", lambda a: a.voxel_size is not None, lambda c: c.grid.voxel_size),
+    ("--band-voxels", lambda a: a.band_voxels is not None, lambda c: c.grid.band_voxels),
     ("--seed", lambda a: a.seed is not None, lambda c: c.train.seed),
     ("--batch-rays", lambda a: a.batch_rays, lambda c: c.train.batch_rays),
     ("--depth-weight", lambda a: a.depth_weight is not None, lambda c: c.train.depth_weight),

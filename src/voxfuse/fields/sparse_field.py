@@ -90,10 +90,11 @@ class SparseVoxelField(VoxelField):
         chunk = 1 << 20
         with torch.no_grad():
             for s in range(0, n, chunk):
-                pts = lo + vertex_of_row[s : s + chunk].astype(np.float64) * voxel_size
+                e = min(s + chunk, n)
+                pts = lo + vertex_of_row[s:e].astype(np.float64) * voxel_size
                 coords = torch.from_numpy(grid_vertex_coords(pts, field.lo, field.voxel_size).astype(np.float32))
-                density[s : s + chunk] = field._lookup(field.density, coords, None)
-                features[s : s + chunk] = field._lookup(field.features, coords, None)
+                density[s:e] = field._lookup(field.density, coords, None)
+                features[s:e] = field._lookup(field.features, coords, None)
         out = cls(field.cfg, lo, voxel_size, shape, vertex_of_row, density, features, field.mlp, field.density_unit)
         out.use_decoder = field.use_decoder
         return out

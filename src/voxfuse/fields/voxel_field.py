@@ -46,6 +46,13 @@ class GridConfig:
     mlp_width: int = 64
     mlp_layers: int = 2  # hidden layers
     dir_freqs: int = 4
+    # The grid after the last growth: "dense" (the box's n_voxels_end vertices) or "sparse" (the
+    # adaptive grid, fields/sparse_field.py: vertices only within band_voxels cells of the surfaces
+    # the depth measured, or of the previous grid's occupied cells without depth, at voxel_size
+    # scene units; 0 = the voxel of n_voxels_end over the box).
+    kind: str = "dense"
+    voxel_size: float = 0.0
+    band_voxels: int = 4
 
 
 def box_shape(lo: np.ndarray, hi: np.ndarray, n_voxels: int) -> tuple[tuple[int, int, int], float]:

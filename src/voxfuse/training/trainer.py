@@ -24,8 +24,10 @@ from tqdm import tqdm
 
 from ..conventions import t_from_z, z_from_t
 from ..errors import VoxfuseError
+from ..fields.allocation import check_sparse_fits, depth_band_vertices, lattice_shape, occupancy_band_vertices
 from ..fields.bounds import depth_points, scene_bounds
-from ..fields.voxel_field import VoxelField
+from ..fields.sparse_field import SparseVoxelField, field_from_state
+from ..fields.voxel_field import VoxelField, box_shape
 from ..io.formats import detect_format
 from ..io.posed_transforms import source_files, write_posed_transforms
 from ..rendering.render import RenderSettings, render_rays
@@ -63,6 +65,7 @@ class TrainState:
     appearance: FrameAppearance | None = None
     it_at_growth: int = 0
     notes: list | None = None  # warnings found during the fit (kept in the summary)
+    capture: Capture | None = None  # what the sparse grid allocates from (depth of the training frames)
 
 
 def _dense_optimiser(cfg: RunConfig, field: VoxelField, bg: Background) -> torch.optim.Adam:
@@ -100,6 +103,8 @@ def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = N
     t = cfg.train
     if start is None:
         bounds = np.asarray(cfg.bbox, np.float64).reshape(2, 3) if cfg.bbox else scene_bounds(capture, train_idx)
+        if cfg.grid.kind == "sparse":  # the box only shrinks: its lattice bounds the final one
+            check_sparse_fits(bounds[0], bounds[1], sparse_voxel_size(cfg, bounds), cfg.grid.n_features)
         field = VoxelField.create(cfg.grid, bounds[0], bounds[1], seed=t.seed)
         field.use_decoder = False  # coarse phase
         if capture.depths is not None and t.depth_seed_alpha > 0:
@@ -127,7 +132,8 @@ def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = N
                                 gyro=GyroPrior.from_capture(capture, train_idx), start_iter=t.pose_warmup_iters)
     appearance = FrameAppearance(len(train_idx), t.lr_appearance) if t.appearance else None
     return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(t.seed),
-                      grown=0 if start is None else 1, history=[], poses=poses, appearance=appearance, notes=[])
+                      grown=0 if start is None else 1, history=[], poses=poses, appearance=appearance, notes=[],
+                      capture=capture)
 
 
 def prior_start(capture: Capture, cfg: RunConfig) -> VoxelField:
@@ -163,7 +169,7 @@ def state_dict(state: TrainState, cfg: RunConfig) -> dict:
 
 
 def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
-    field = VoxelField.from_state(cfg.grid, saved["field"])
+    field = field_from_state(cfg.grid, saved["field"])
     bg = Background(saved["background"]["logits"].clone().requires_grad_(saved["background"]["learned"]), saved["background"]["learned"])
     threshold = cfg.train.weight_threshold if saved["grown"] else 0.0
     scene = FittedScene(field, bg, saved["occupancy"], RenderSettings(weight_threshold=threshold))
@@ -183,7 +189,7 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
     if cfg.train.appearance:
         appearance = FrameAppearance(len(capture.splits["train"]), cfg.train.lr_appearance, saved.get("appearance"))
     return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
-                      poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []))
+                      poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []), capture)
 
 
 def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
@@ -218,7 +224,10 @@ def grow(state: TrainState, cfg: RunConfig) -> None:
     if box is None:
         state.notes.append(f"growth {state.grown} at iteration {state.it}: fewer than {MIN_OCCUPIED_CELLS} occupied cells, box kept")
         box = np.stack([old.lo, old.hi])
-    field = old.resampled(box[0], box[1], n_voxels)
+    if g.kind == "sparse" and state.grown == len(t.grow_at):
+        field = sparse_grid(old, box, cfg, state.capture)
+    else:
+        field = old.resampled(box[0], box[1], n_voxels)
     field.use_decoder = True
     state.scene.field = field
     state.scene.settings = RenderSettings(weight_threshold=t.weight_threshold)
@@ -226,6 +235,30 @@ def grow(state: TrainState, cfg: RunConfig) -> None:
     state.opt_density, state.opt_features = _grid_optimisers(cfg, field)
     state.opt_density.step_count = state.opt_features.step_count = state.it
     state.it_at_growth = state.it
+
+
+def sparse_voxel_size(cfg: RunConfig, box: np.ndarray) -> float:
+    """The sparse grid's voxel: ``cfg.grid.voxel_size``, or (0) that of ``n_voxels_end`` over ``box``."""
+    if cfg.grid.kind not in ("dense", "sparse"):
+        raise VoxfuseError(f"grid kind must be dense or sparse, not {cfg.grid.kind!r}")
+    return float(cfg.grid.voxel_size or box_shape(box[0], box[1], cfg.grid.n_voxels_end)[1])
+
+
+def sparse_grid(old: VoxelField, box: np.ndarray, cfg: RunConfig, capture: Capture | None) -> SparseVoxelField:
+    """The last growth of a sparse run: the lattice at :func:`sparse_voxel_size` over ``box``,
+    vertices within ``band_voxels`` cells of the training frames' unprojected depth (captures with
+    depth) or of ``old``'s occupied cells (without), values carried over from ``old`` by trilinear
+    interpolation. The memory check comes before the lattice and again before the rows."""
+    g, t = cfg.grid, cfg.train
+    voxel = sparse_voxel_size(cfg, box)
+    check_sparse_fits(box[0], box[1], voxel, g.n_features)
+    shape = lattice_shape(box[0], box[1], voxel)
+    if capture is not None and capture.depths is not None:
+        vertices = depth_band_vertices(capture, capture.splits["train"], box[0], shape, voxel, g.band_voxels)
+    else:
+        vertices = occupancy_band_vertices(old.occupancy(t.occupancy_alpha), old.lo, old.hi, box[0], shape, voxel, g.band_voxels)
+    check_sparse_fits(box[0], box[1], voxel, g.n_features, n_rows=len(vertices))
+    return SparseVoxelField.from_field(old, box[0], voxel, shape, vertices)
 
 
 def growth_due(state: TrainState, cfg: RunConfig, progress: float) -> bool:
@@ -332,7 +365,7 @@ def compile_kernels(capture: Capture, cfg: RunConfig) -> float:
     seconds it took. The real state is untouched."""
     t0 = time.perf_counter()
     tiny = RunConfig.from_dict(cfg.to_dict())
-    tiny.grid = dataclasses.replace(tiny.grid, n_voxels_start=6**3, n_voxels_end=8**3)
+    tiny.grid = dataclasses.replace(tiny.grid, n_voxels_start=6**3, n_voxels_end=8**3, voxel_size=0.0)
     tiny.train = dataclasses.replace(tiny.train, batch_rays=64, depth_seed_alpha=0.0, grow_at=(0.0,), min_phase_iters=0, prior=None)
     idx = capture.splits["train"][:2]
     sub = dataclasses.replace(capture, splits={"train": idx, "test": idx})
@@ -457,6 +490,9 @@ def fit(
         "train_seconds": round(state.seconds, 2),
         "train_psnr": round(psnr_from_mse(ema_mse), 3) if ema_mse is not None else None,
         "grid_shape": list(state.scene.field.shape),
+        "grid": state.scene.field.kind,
+        "allocated_vertices": int(getattr(state.scene.field, "n_allocated", np.prod(state.scene.field.shape))),
+        "voxel_size": state.scene.field.voxel_size,
         "bounds": [state.scene.field.lo.tolist(), state.scene.field.hi.tolist()],
         "n_train_frames": int(len(capture.splits["train"])),
         "growths": state.grown,
