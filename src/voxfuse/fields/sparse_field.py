@@ -8,7 +8,7 @@ to: raw density :data:`EMPTY_RAW` (``sigma = softplus(EMPTY_RAW + b) / u``, abou
 no opacity) and features 0. It never receives a gradient, so the optimiser never moves it.
 ``vertex_of_row`` (int32 ``[N, 3]``) is the inverse map, for the smoothness step and checkpoints.
 
-Memory: 4 bytes per lattice vertex (links) + 1 per cell (occupancy) + about 216 bytes per allocated
+Memory: 4 bytes per lattice vertex (links) + 1 per cell (occupancy) + about 222 bytes per allocated
 vertex (13 float32 channels x value, gradient, two Adam moments, + index and masks): a 4 x 4 x 3 m
 room at 1 cm is 48 M links (192 MB); a 5 cm thick shell over 30 m^2 of surface at 1 cm is 1.5 M rows
 (0.33 GB).
