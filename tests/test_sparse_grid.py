@@ -203,3 +203,18 @@ def test_sparse_field_state_round_trip():
     pts = torch.rand(100, 3) * 2 - 1
     with torch.no_grad():
         torch.testing.assert_close(back.sigma(pts), sparse.sigma(pts))
+
+
+@pytest.mark.parametrize("threshold", [0.0, 1e-3, 0.5])
+def test_occupancy_from_rows_equals_occupancy_over_every_cell(threshold):
+    links, rows, vertices = sparse_grid(torch.float32, shape=(6, 5, 7), channels=1, keep=0.3)
+    rows[:-1] *= 6.0
+    rows[-1] = EMPTY_RAW
+    alpha = -np.expm1(-np.logaddexp(0.0, rows[:, 0].numpy() - 8.0))
+    hot = alpha > threshold
+    full = np.empty((5, 4, 6), bool)
+    sparse_kernels.occupancy(links, hot, full)
+    fast = np.empty_like(full)
+    sparse_kernels.occupancy_from_rows(vertices, hot, fast)
+    np.testing.assert_array_equal(fast, full)
+    assert 0 < full.sum() < full.size or threshold == 0.0

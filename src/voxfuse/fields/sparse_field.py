@@ -144,7 +144,7 @@ class SparseVoxelField(VoxelField):
         alpha = -np.expm1(-np.logaddexp(0.0, raw + self.shift) * (self.step / self.density_unit))
         hot = alpha > alpha_threshold
         out = np.empty(tuple(n - 1 for n in self.shape), np.bool_)
-        sparse_kernels.occupancy(self.links, hot, out)
+        sparse_kernels.occupancy_from_rows(self.vertex_of_row, hot, out)
         return out
 
     def seed_density(self, points: np.ndarray, alpha: float) -> int:

@@ -208,6 +208,27 @@ def occupancy(links, hot, out):
                                 or hot[links[i + 1, j + 1, k]] or hot[links[i + 1, j + 1, k + 1]])
 
 
+@nb.njit(**_JIT)
+def occupancy_from_rows(vertex_of_row, hot, out):
+    """:func:`occupancy` in O(rows) instead of O(cells): ``out`` (``[X - 1, Y - 1, Z - 1]`` bool)
+    is cleared, then the (up to) 8 cells around each hot allocated vertex are marked. ``hot[N]``
+    (the empty row) hot marks every cell, as :func:`occupancy` would (a threshold of 0)."""
+    cx, cy, cz = out.shape
+    n = vertex_of_row.shape[0]
+    flag = hot[n]
+    out[:] = flag
+    if flag:
+        return
+    for r in range(n):
+        if not hot[r]:
+            continue
+        i, j, k = vertex_of_row[r, 0], vertex_of_row[r, 1], vertex_of_row[r, 2]
+        for ii in range(max(i - 1, 0), min(i, cx - 1) + 1):
+            for jj in range(max(j - 1, 0), min(j, cy - 1) + 1):
+                for kk in range(max(k - 1, 0), min(k, cz - 1) + 1):
+                    out[ii, jj, kk] = True
+
+
 @nb.njit(parallel=True, **_JIT)
 def smoothness_step_rows(links, vertex_of_row, data, rows, rate, step):
     """The sparse :func:`voxfuse.rendering.kernels.smoothness_step_rows`: at each listed row ``r``
