@@ -49,10 +49,11 @@ class GridConfig:
     # The grid after the last growth: "dense" (the box's n_voxels_end vertices) or "sparse" (the
     # adaptive grid, fields/sparse_field.py: vertices only within band_voxels cells of the surfaces
     # the depth measured, or of the previous grid's occupied cells without depth, at voxel_size
-    # scene units; 0 = the voxel of n_voxels_end over the box).
+    # scene units; 0 = the voxel of n_voxels_end over the box). Band 2 at 1 cm on redkitchen: 3.2 M
+    # of 43 M lattice vertices, 0.98 GiB of grid (band 4: 4.8 M, 1.32 GiB).
     kind: str = "dense"
     voxel_size: float = 0.0
-    band_voxels: int = 4
+    band_voxels: int = 2
 
 
 def box_shape(lo: np.ndarray, hi: np.ndarray, n_voxels: int) -> tuple[tuple[int, int, int], float]:
