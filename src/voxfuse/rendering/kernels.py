@@ -366,7 +366,7 @@ def adam_update_rows(param, grad, m, v, rows, lr, beta1, beta2, eps, bc1, bc2):
 @nb.njit(parallel=True, **_JIT)
 def smoothness_step_rows(grid, rows, rate, step):
     """One explicit step down the squared total variation at the listed vertices (flat indices over
-    ``X * Y * Z``) of the ``[X, Y, Z, C]`` grid: ``grid[v] -= rate * sum_{n in N6(v)} (grid[v] -
+    ``X * Y * Z``) of the C-contiguous ``[X, Y, Z, C]`` grid: ``grid[v] -= rate * sum_{n in N6(v)} (grid[v] -
     grid[n])``, the gradient with respect to ``grid[v]`` of ``1/2 sum over grid edges (u, n) of
     |grid[u] - grid[n]|^2`` (neighbours outside the grid are left out). Every step is computed from
     the grid before any vertex moves (``step`` is ``[len(rows), C]`` scratch), so the result does not
@@ -393,10 +393,7 @@ def smoothness_step_rows(grid, rows, rate, step):
             if k < nz - 1:
                 acc += g - grid[i, j, k + 1, c]
             step[q, c] = rate * acc
+    flat = grid.reshape(nx * ny * nz, nc)  # a view of the (C-contiguous) grid
     for q in nb.prange(rows.shape[0]):
-        r = rows[q]
-        i = r // (ny * nz)
-        j = (r // nz) % ny
-        k = r % nz
         for c in range(nc):
-            grid[i, j, k, c] -= step[q, c]
+            flat[rows[q], c] -= step[q, c]
