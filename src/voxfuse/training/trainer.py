@@ -362,7 +362,7 @@ def fit_step(state: TrainState, data: TrainFrames, cfg: RunConfig, progress: flo
 
 
 def compile_kernels(capture: Capture, cfg: RunConfig) -> float:
-    """Run the whole step (coarse, growth, fine) on a tiny throwaway field so that every numba
+    """Run the whole step (coarse, growth, fine) and a render on a tiny throwaway field so that every numba
     kernel is compiled (or loaded from its cache) before the budget's clock starts; returns the
     seconds it took. The real state is untouched."""
     t0 = time.perf_counter()
@@ -376,6 +376,7 @@ def compile_kernels(capture: Capture, cfg: RunConfig) -> float:
     train_step(state, data, tiny, 1.0)
     grow(state, tiny)
     train_step(state, data, tiny, 1.0)
+    collapse_check(state, data)  # the no-gradient render of evaluation and the viewer
     return time.perf_counter() - t0
 
 
