@@ -51,10 +51,10 @@ BAND_RAYS = 16384
 #: than 1e-3 and 43 dB PSNR against the 1e-3 frame.
 FULL_WEIGHT_THRESHOLD = 1e-3
 MOVING_WEIGHT_THRESHOLD = 1e-2
-#: Moving frames also sample at twice the field's step (``RenderSettings.step_scale``): lego,
-#: 256x256, one thread, threshold 1e-2: 178 -> 125 ms a frame, 48.6 dB PSNR against the
-#: full-quality frame (43.9 dB at the field's own step; 3x: 105 ms, 44.7 dB).
-MOVING_STEP_SCALE = 2.0
+#: Moving frames also sample at three times the field's step (``RenderSettings.step_scale``):
+#: lego, 256x256, one thread, threshold 1e-2, idle machine (2026-12-15): 115 ms a frame at 2x
+#: (48.6 dB PSNR against the full-quality frame), 92 ms at 3x (44.3 dB), 82 ms at 4x (39.3 dB).
+MOVING_STEP_SCALE = 3.0
 MAX_FRUSTA = 300
 
 
