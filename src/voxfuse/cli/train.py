@@ -70,7 +70,8 @@ def add_parser(sub, name: str) -> None:
                    help="smoothness of the density grid: each iteration moves every touched vertex by RATE times the "
                    "gradient of the squared total variation, outside Adam (from the first growth on; default 0 = off)")
     p.add_argument("--tv-features", type=options.smoothing_rate(), metavar="RATE",
-                   help="the same for the feature grid (default 0 = off)")
+                   help="the same for the feature grid (default %g, chosen on validation splits; 0 = off)"
+                   % RunConfig().train.tv_features)
     p.add_argument("--depth-seed", type=options.fraction(below_one=True), metavar="ALPHA",
                    help="start the density at step opacity ALPHA around the measured depth (0 = off, the default)")
     p.add_argument("--batch-rays", type=options.batch_rays(), help="rays per iteration")

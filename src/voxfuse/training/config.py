@@ -34,9 +34,11 @@ class TrainConfig:
     line_of_sight_margin_voxels: float = 2.0
     # Smoothness step rates of the density and feature grids (training/smoothness.py: an explicit
     # step down the squared total variation at touched vertices, scaled like the learning rate),
-    # from the first growth on; 0 = off.
+    # from the first growth on; 0 = off. Chosen on validation splits (docs/validation.md): feature
+    # smoothing 1e-3 gives lego val +0.47 dB and leaves redkitchen val as it was (1e-2: lego +0.73,
+    # the room -0.61 dB); density smoothing only hurt.
     tv_density: float = 0.0
-    tv_features: float = 0.0
+    tv_features: float = 1e-3
     grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows
     # A phase (the coarse one, and each grid between two growths) also needs this many iterations
     # (capped at its share of an iteration budget), so slow first iterations cannot skip it.
