@@ -362,9 +362,9 @@ def fit_step(state: TrainState, data: TrainFrames, cfg: RunConfig, progress: flo
 
 
 def compile_kernels(capture: Capture, cfg: RunConfig) -> float:
-    """Run the whole step (coarse, growth, fine) and a render on a tiny throwaway field so that every numba
-    kernel is compiled (or loaded from its cache) before the budget's clock starts; returns the
-    seconds it took. The real state is untouched."""
+    """Run the whole step (coarse, growth, fine) and a render on a tiny throwaway field so that
+    every numba kernel is compiled (or loaded from its cache) before the budget's clock starts;
+    returns the seconds it took. The real state is untouched."""
     t0 = time.perf_counter()
     tiny = RunConfig.from_dict(cfg.to_dict())
     tiny.grid = dataclasses.replace(tiny.grid, n_voxels_start=6**3, n_voxels_end=8**3, voxel_size=0.0)
