@@ -17,6 +17,7 @@ from voxfuse.cli.main import main
 from voxfuse.errors import VoxfuseError
 from voxfuse.fields.voxel_field import GridConfig, VoxelField
 from voxfuse.io import load_capture
+from voxfuse.conventions import grid_vertex_coords
 from voxfuse.io.euroc import write_euroc_imu
 from voxfuse.online import capture_index
 from voxfuse.online.capture_index import index_capture
@@ -228,6 +229,33 @@ def test_grown_box_ignores_a_few_outliers_and_holds_new_points():
 def wall_keyframe(k: int, world_from_cam: np.ndarray) -> Keyframe:
     rgb = np.full((48, 64, 3), 0.2 + 0.1 * k, np.float32)
     return Keyframe(k, f"kf{k}", float(k), rgb, WALL.astype(np.float32), None, K, None, world_from_cam)
+
+
+def test_the_finish_restarts_from_a_coarse_grid_over_a_generous_cube():
+    """``Mapper.restart_coarse``: the map so far on the coarse grid over a cube ``finish_box_scale``
+    times the box's longest side about its centre, old values kept inside the old box, the
+    schedule from the start (decoder off) and box tightening on for the rest of the fit."""
+    cfg = stream_run_config(preset("tiny"))
+    mapper = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False)
+    mapper.add(wall_keyframe(0, pose(0.0)))
+    for _ in range(3):
+        mapper.round(0.4)
+    old = mapper.state.scene.field
+    assert mapper.state.grown > 0 and mapper.cfg.train.tighten_alpha == 0.0
+    mapper.restart_coarse()
+    new = mapper.state.scene.field
+    side = MapperConfig().finish_box_scale * np.max(old.hi - old.lo)
+    np.testing.assert_allclose(new.hi - new.lo, side, rtol=0.05)  # a cube (up to the lattice's rounding)
+    np.testing.assert_allclose(0.5 * (new.lo + new.hi), 0.5 * (old.lo + old.hi), atol=new.voxel_size)
+    assert np.all(new.lo <= old.lo) and np.all(new.hi >= old.hi)
+    assert np.prod(new.shape) <= 1.3 * cfg.grid.n_voxels_start and mapper.state.grown == 0 and not new.use_decoder
+    assert mapper.cfg.train.tighten_alpha > 0 and cfg.train.tighten_alpha == 0.0  # the caller's config untouched
+    pts = torch.from_numpy((0.5 * (old.lo + old.hi) + 0.2 * (old.hi - old.lo) * np.random.default_rng(0).uniform(-1, 1, (50, 3))).astype(np.float32))
+    with torch.no_grad():  # a coarse sampling of the old field: equal at the new vertices, close between them
+        idx = np.round(grid_vertex_coords(pts.numpy().astype(np.float64), new.lo, new.voxel_size)).astype(int)
+        at = torch.from_numpy((new.lo + idx * new.voxel_size).astype(np.float32))
+        torch.testing.assert_close(new.sigma(at), old.sigma(at), rtol=1e-4, atol=1e-4)
+    assert len(mapper.round(0.01)) == MapperConfig().steps_per_round  # the coarse phase trains
 
 
 def test_the_box_grows_when_the_camera_turns_toward_new_space():

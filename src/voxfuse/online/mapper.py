@@ -20,6 +20,9 @@
   budget: vertices inside the old box take its trilinear values, new space starts empty (the
   value of an untrained grid), not with the old border values that
   :meth:`VoxelField.resampled` would copy outwards.
+* **Finish** (:meth:`Mapper.restart_coarse`): once every keyframe is in, the final refinement
+  restarts from the coarse grid over a generous cube, with the trainer's whole schedule and box
+  tightening, as an offline fit runs.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from ..errors import VoxfuseError
 from ..fields.voxel_field import VoxelField, box_shape
 from ..rendering.interp import trilinear
 from ..sim.procedural import render_capture
-from ..training.config import RunConfig
+from ..training.config import RunConfig, TrainConfig
 from ..training.frames import TrainFrames
 from ..training.optim import SparseGridAdam
 from ..training.trainer import TrainState, fit_step, grow, initial_state
@@ -59,6 +62,10 @@ class MapperConfig:
     # opacity, so mapping starts past the coarse phase (0 = off: the trainer's coarse phase, which
     # samples every cell of the box, far too slow for a room in real time).
     seed_alpha: float = 0.3
+    # The final refinement restarts from the coarse grid over a cube this many times the box's
+    # longest side (Mapper.restart_coarse; 0 = keep refining the streamed grid). Chosen on two
+    # procedural validation chairs (F 0.653 -> 0.681, 0.951 -> 0.990).
+    finish_box_scale: float = 1.6
 
 
 @dataclass
@@ -314,6 +321,24 @@ class Mapper:
             return
         install_field(self.state, expanded_field(field, box[0], box[1], level_budget(self.state, self.cfg)), self.cfg)
         self.box_growths.append({"keyframe": kf.name, "lo": box[0].tolist(), "hi": box[1].tolist(), "iteration": self.state.it})
+
+    def restart_coarse(self) -> None:
+        """Start the final refinement the way an offline fit starts: the map so far sampled onto the
+        coarse grid (``n_voxels_start`` vertices) over a cube ``finish_box_scale`` times the box's
+        longest side about its centre (space outside the old box empty, :func:`expanded_field`),
+        the decoder off and the growth schedule from the beginning, with box tightening on. While
+        frames arrive the box has to stay tight (unseen space is not empty); once every keyframe is
+        in, the coarse phase over a generous box and the tightening at each growth are what the
+        offline fit has and the streamed fine grid lacked (chair: F 0.80 -> 0.94, docs/benchmarks.md)."""
+        field = self.state.scene.field
+        centre, half = 0.5 * (field.lo + field.hi), 0.5 * self.mcfg.finish_box_scale * float(np.max(field.hi - field.lo))
+        coarse = expanded_field(field, centre - half, centre + half, self.cfg.grid.n_voxels_start)
+        coarse.use_decoder = False
+        self.state.grown = 0
+        install_field(self.state, coarse, self.cfg)
+        self.state.it_at_growth = self.state.it
+        self.cfg = RunConfig.from_dict(self.cfg.to_dict())
+        self.cfg.train = dataclasses.replace(self.cfg.train, tighten_alpha=TrainConfig().tighten_alpha)
 
     def stream_progress(self) -> float:
         return min(self.state.it / self.mcfg.schedule_iters, self.mcfg.stream_progress_cap)

@@ -11,7 +11,8 @@ Threads (two cores; torch, numba and Open3D release the GIL in their kernels):
   Frames are never dropped: a frame that waited is tracked late and counted.
 * **mapping** (the calling thread, so Ctrl-C lands there): takes the new keyframes between
   rounds and runs :class:`~voxfuse.online.mapper.Mapper` rounds until the stream ends, then a
-  final refinement of ``finish_seconds`` over all keyframes, and writes a normal run folder.
+  final refinement of ``finish_seconds`` over all keyframes (restarted from a coarse grid over a
+  generous cube, :meth:`~voxfuse.online.mapper.Mapper.restart_coarse`), and writes a normal run folder.
 
 A frame is *late* when its tracking finished more than one frame interval (the median spacing of
 the frames' timestamps divided by the rate; with ``--rate max`` the sensor's own interval: would it
@@ -442,11 +443,16 @@ class _MappingLoop:
         self.iterations_in_stream = m.iterations
 
     def finish(self) -> None:
-        """Refine over all keyframes, progress from where the stream left it to 1."""
+        """Refine over all keyframes: restarted from the coarse grid (:meth:`Mapper.restart_coarse`,
+        progress from 0 to 1) unless ``finish_box_scale`` is 0 (progress from where the stream left
+        it to 1)."""
         m = self.mapper
         if m.state is None or self.scfg.finish_seconds <= 0:
             return
         p0 = m.stream_progress()
+        if m.mcfg.finish_box_scale > 0:
+            m.restart_coarse()
+            p0 = 0.0
         t0 = time.perf_counter()
         it0 = m.iterations
         while True:
