@@ -51,7 +51,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--no-imu", action="store_true", help="do not replay the capture's IMU samples")
     p.add_argument("--max-frames", type=options.count(), metavar="N", help="stream only the first N frames")
     p.add_argument("--finish-seconds", type=options.nonnegative(), default=s.finish_seconds, metavar="S",
-                   help=f"refine the map over all keyframes for S seconds after the last frame (default {s.finish_seconds:g}; 0 = off)")
+                   help=f"refine the map over all keyframes for S seconds after the last frame, restarting from a "
+                   f"coarse grid as an offline fit does (so give it tens of seconds; default {s.finish_seconds:g}; 0 = off)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="named field/fit configuration")
     p.add_argument("--bbox", type=options.finite(), nargs=6, action=options.Box, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="a fixed scene box, each MIN below its MAX (default: from the first keyframe's depth, growing as "
