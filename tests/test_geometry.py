@@ -94,3 +94,35 @@ def test_tsdf_needs_depth(tmp_path):
 
     folder = write_blender(tmp_path / "bl")
     assert main(["tsdf", str(folder), "--out", str(tmp_path / "t.ply")]) == 2
+
+
+def test_align_poses_scores_the_shape_of_a_map_built_in_a_trackers_frame(tmp_path, nerfstudio_dir):
+    """A tracker's world differs from the ground truth's by a rigid motion M (the gauge): the map
+    and the estimated cameras are both M times the truth. Unaligned the map scores badly; aligned by
+    its trajectory's fit onto the ground-truth cameras it scores as the truth itself."""
+    from scipy.spatial.transform import Rotation
+
+    from voxfuse.evaluation.trajectory import read_trajectory
+    from voxfuse.io.tum import write_tum_trajectory
+
+    truth = procedural_scene_mesh(objects_only=True)
+    truth.export(nerfstudio_dir / "gt_mesh.ply")
+    move = np.eye(4)
+    move[:3, :3] = Rotation.from_euler("xyz", [4.0, -6.0, 9.0], degrees=True).as_matrix()
+    move[:3, 3] = [0.08, -0.05, 0.03]
+    times, gt_poses, _ = read_trajectory(nerfstudio_dir, fps=10.0)  # the fixture has no timestamps
+    write_tum_trajectory(tmp_path / "est.txt", times, move @ gt_poses)
+    truth.copy().apply_transform(move).export(tmp_path / "pred.ply")
+    out = tmp_path / "m.json"
+    args = ["eval-geometry", str(tmp_path / "pred.ply"), "--gt", str(nerfstudio_dir), "--json", str(out)]
+    assert main(args) == 0
+    unaligned = json.loads(out.read_text())["fscore"]
+    assert unaligned < 0.5, unaligned  # measured 0.22
+    assert main(args + ["--align-poses", str(tmp_path / "est.txt"), "--fps", "10"]) == 0
+    m = json.loads(out.read_text())
+    assert m["fscore"] > 0.99 and m["accuracy"] < 1e-3
+    assert m["aligned_by"]["ate_rmse_m"] < 1e-6 and m["aligned_by"]["n_associated"] == len(times)
+    np.testing.assert_allclose(m["aligned_by"]["gt_from_est"], np.linalg.inv(move), atol=1e-6)
+    with pytest.raises(VoxfuseError, match="capture folder"):
+        from voxfuse.evaluation.geometry import evaluate_geometry
+        evaluate_geometry(tmp_path / "pred.ply", nerfstudio_dir / "gt_mesh.ply", align_poses=tmp_path / "est.txt", fps=10.0)

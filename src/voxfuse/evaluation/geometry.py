@@ -12,6 +12,12 @@ With ``d(p, S)`` the distance from ``p`` to the nearest sample of ``S``:
 * volumetric IoU at 32^3 (the 3D-R2N2 / Pix2Vox protocol) and 128^3 on the ground truth's binvox-style
   cube (from its bounding-box minimum, side = its longest side); the prediction's surface (for a run,
   its marching-cubes mesh) is voxelised like the ground truth (surface voxels + hole filling).
+
+A reconstruction from *estimated* poses lives in the estimate's frame, which no input can tie to
+the ground truth's (the gauge: SLAM's first frame and its drift). ``align_poses`` (a trajectory the
+run was fitted with) scores the shape instead: the prediction is moved by the rigid SE(3) that
+aligns that trajectory onto the ground truth's camera poses (Umeyama, the alignment the ATE uses,
+:func:`voxfuse.evaluation.trajectory.trajectory_errors`) before any metric is taken.
 """
 
 from __future__ import annotations
@@ -94,9 +100,23 @@ def _grid_mesh(occ: np.ndarray, lo, scale) -> trimesh.Trimesh:
     return trimesh.Trimesh((v - 0.5) * scale / occ.shape[0] + np.asarray(lo), f, process=False)
 
 
-def evaluate_geometry(pred, gt, threshold: float | None = None, resolution: int = 256, level: float | None = None) -> dict:
+def trajectory_alignment(est, gt, fps: float | None = None) -> dict:
+    """The rigid SE(3) ``gt_from_est`` ``[4, 4]`` that aligns trajectory ``est`` onto ``gt`` (any
+    input :func:`~voxfuse.evaluation.trajectory.read_trajectory` reads; associated by timestamp),
+    with the ATE after it (m); ``fps`` times the poses of inputs without timestamps (frame k at k / fps s)."""
+    from ..evaluation.trajectory import evaluate_trajectory_files
+
+    errors = evaluate_trajectory_files(est, gt, align="se3", fps=fps)
+    return {"estimate": str(est), "ground_truth": str(gt), "gt_from_est": errors["gt_from_est"],
+            "n_associated": errors["n_associated"], "ate_rmse_m": errors["ate_m"]["rmse"]}
+
+
+def evaluate_geometry(pred, gt, threshold: float | None = None, resolution: int = 256, level: float | None = None,
+                      align_poses=None, fps: float | None = None) -> dict:
     """Score PRED (a run folder or a mesh file) against GT (a mesh file, an occupancy ``.npz``, or a
-    simulated capture folder with ``gt_mesh.ply`` and ``occupancy_{32,128}.npz``)."""
+    simulated capture folder with ``gt_mesh.ply`` and ``occupancy_{32,128}.npz``). ``align_poses``:
+    the trajectory PRED was fitted with; PRED is first moved by its alignment onto GT's camera poses
+    (GT must then be a capture folder; see the module doc); ``fps`` times trajectories without timestamps."""
     from pathlib import Path
 
     from ..export.geometry import extract_mesh
@@ -129,11 +149,18 @@ def evaluate_geometry(pred, gt, threshold: float | None = None, resolution: int 
         pred_mesh = _load_mesh_file(pred)
     else:
         raise VoxfuseError(f"{pred}: neither a run folder (with checkpoint.pt) nor a mesh file")
+    alignment = None
+    if align_poses is not None:
+        if not gt.is_dir():
+            raise VoxfuseError(f"--align-poses needs the ground-truth camera poses: give --gt as a capture folder, not {gt}")
+        alignment = trajectory_alignment(Path(align_poses), gt, fps)
+        pred_mesh = pred_mesh.copy()
+        pred_mesh.apply_transform(np.asarray(alignment["gt_from_est"], np.float64))
     metrics = surface_metrics(pred_mesh, gt_mesh, threshold)
     for n, g in sorted(gt_grids.items()):
         # Both sides are voxelised the same way (surface + hole filling), so a field that is only a
         # shell around the surface and a TSDF mesh are scored alike.
         pred_occ = voxelize(pred_mesh.vertices, pred_mesh.faces, g["lo"], float(g["scale"]), n)
         metrics[f"iou_{n}"] = iou(pred_occ, g["occupancy"].astype(bool))
-    metrics.update(pred=str(pred), gt=str(gt), n_points=N_POINTS, pred_faces=int(len(pred_mesh.faces)))
+    metrics.update(pred=str(pred), gt=str(gt), n_points=N_POINTS, pred_faces=int(len(pred_mesh.faces)), aligned_by=alignment)
     return metrics
