@@ -75,6 +75,7 @@ RANGES = {
     ("eval-geometry", "--threshold"): "> 0",
     ("eval-geometry", "--resolution"): "from 8 to 1024",
     ("eval-geometry", "--level"): "0 < x < 1",
+    ("eval-geometry", "--fps"): "0 < x <= 1000",
     ("tsdf", "--voxel-size"): "> 0",
     ("tsdf", "--weight-threshold"): ">= 0",
     ("tsdf", "--downscale"): ">= 1",
