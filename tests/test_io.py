@@ -86,6 +86,29 @@ def test_7scenes_fixture(tmp_path):
     np.testing.assert_allclose(cap.world_from_cam[2][0, 3], 0.2)
 
 
+def test_frames_of_another_size_are_an_error_naming_both_files(tmp_path):
+    """Frames are decoded into one preallocated array (io/common.FrameStack), so a frame of
+    another size is caught as it arrives, naming it and the first frame."""
+    folder = write_7scenes(tmp_path / "rk", n=3)
+    Image.fromarray(np.full((8, 10, 3), 100, np.uint8)).save(folder / "frame-000002.color.jpg")
+    Image.fromarray(np.full((8, 10), 1500, np.uint16)).save(folder / "frame-000002.depth.png")
+    with pytest.raises(VoxfuseError, match=r"frame-000002.color.jpg: image is 10x8 but .*frame-000000.color.jpg is 8x6"):
+        load_capture(folder)
+
+
+def test_frame_stack_equals_np_stack():
+    from voxfuse.io.common import FrameStack
+
+    frames = [np.random.default_rng(k).random((4, 5, 3)).astype(np.float32) for k in range(3)]
+    full, part = FrameStack(3, "image"), FrameStack(4, "image")
+    for k, f in enumerate(frames):
+        full.append(f, f"f{k}")
+        part.append(f, f"f{k}")
+    np.testing.assert_array_equal(full.array(), np.stack(frames))
+    np.testing.assert_array_equal(part.array(), np.stack(frames))  # fewer frames than its capacity
+    assert full.array().dtype == np.float32 and len(part) == 3
+
+
 @pytest.mark.parametrize(
     "break_it, message",
     [

@@ -14,7 +14,7 @@ import numpy as np
 from ..conventions import opencv_from_opengl_pose
 from ..errors import VoxfuseError
 from ..types import Capture
-from .common import json_list, json_number, json_object, json_text, matrix4, read_json, scale_intrinsics
+from .common import FrameStack, json_list, json_number, json_object, json_text, matrix4, read_json, scale_intrinsics
 from .images import downscale_image, read_rgb
 
 SPLITS = ("train", "val", "test")
@@ -32,7 +32,7 @@ def _image_path(folder: Path, file_path: str) -> Path:
 def load_blender(folder: Path, downscale: int = 1, background=(1.0, 1.0, 1.0)) -> Capture:
     folder = Path(folder)
     bg = np.asarray(background, np.float32)
-    images, poses, intr, names, splits = [], [], [], [], {}
+    listed = []  # (split, meta_path, camera_angle_x, frames), read before any image is decoded
     for split in SPLITS:
         meta_path = folder / f"transforms_{split}.json"
         if not meta_path.is_file():
@@ -44,6 +44,12 @@ def load_blender(folder: Path, downscale: int = 1, background=(1.0, 1.0, 1.0)) -
         if "camera_angle_x" not in meta:
             raise VoxfuseError(f"{meta_path}: missing 'camera_angle_x'")
         angle_x = json_number(meta["camera_angle_x"], str(meta_path), "camera_angle_x", positive=True)
+        listed.append((split, meta_path, angle_x, frames))
+    if not listed:
+        raise VoxfuseError(f"{folder}: no transforms_{{train,val,test}}.json found")
+    images = FrameStack(sum(len(frames) for *_, frames in listed), "image")
+    poses, intr, names, splits = [], [], [], {}
+    for split, meta_path, angle_x, frames in listed:
         start = len(images)
         for k, fr in enumerate(frames):
             where = f"{meta_path} frame {k}"
@@ -54,20 +60,15 @@ def load_blender(folder: Path, downscale: int = 1, background=(1.0, 1.0, 1.0)) -
             img = read_rgb(path, background=bg)
             h, w = img.shape[:2]
             focal = 0.5 * w / np.tan(0.5 * angle_x)
-            images.append(downscale_image(img, downscale))
+            images.append(downscale_image(img, downscale), path)
             intr.append(scale_intrinsics([focal, focal, 0.5 * w, 0.5 * h], downscale))
             poses.append(opencv_from_opengl_pose(matrix4(fr["transform_matrix"], where)))
             names.append(f"{split}/{path.stem}")
         splits[split] = np.arange(start, len(images))
-    if not images:
-        raise VoxfuseError(f"{folder}: no transforms_{{train,val,test}}.json found")
-    shapes = {im.shape for im in images}
-    if len(shapes) != 1:
-        raise VoxfuseError(f"{folder}: images have different sizes {sorted(shapes)}")
     if "test" not in splits:
         splits["test"] = splits.get("val", splits["train"])
     return Capture(
-        images=np.stack(images),
+        images=images.array(),
         intrinsics=np.stack(intr),
         world_from_cam=np.stack(poses),
         splits=splits,

@@ -1,4 +1,4 @@
-"""Pieces shared by the loaders: JSON reading, hold-out splits, intrinsics scaling."""
+"""Pieces shared by the loaders: JSON reading, hold-out splits, intrinsics scaling, frame stacks."""
 
 from __future__ import annotations
 
@@ -48,6 +48,44 @@ def holdout_splits(n: int) -> dict[str, np.ndarray]:
         return {"train": idx, "test": idx}
     test = idx % HOLDOUT_EVERY == 0
     return {"train": idx[~test], "test": idx[test]}
+
+
+class FrameStack:
+    """Frames decoded one at a time into one array, allocated at the first frame for ``capacity``
+    frames: ``np.stack`` of a list holds every frame twice at its peak (lego at 400x400: 1.5 GB for
+    its 0.73 GB of images). Every frame must have the first one's shape and dtype; ``what`` names
+    them in the error (e.g. "image"). Example: ``s = FrameStack(2, "image"); s.append(a, path_a);
+    s.append(b, path_b); s.array()`` is ``np.stack([a, b])``."""
+
+    def __init__(self, capacity: int, what: str):
+        self.capacity, self.what = capacity, what
+        self.n = 0
+        self._data: np.ndarray | None = None
+        self._first = ""
+
+    def append(self, frame: np.ndarray, source) -> None:
+        """Copy ``frame`` (decoded from ``source``, a path) in; a frame of another size is an error
+        naming both files (per-frame intrinsics are supported, per-frame image sizes are not)."""
+        if self._data is None:
+            self._data = np.empty((self.capacity, *frame.shape), frame.dtype)
+            self._first = str(source)
+        elif frame.shape != self._data.shape[1:]:
+            size = lambda shape: f"{shape[1]}x{shape[0]}"  # noqa: E731
+            raise VoxfuseError(f"{source}: {self.what} is {size(frame.shape)} but {self._first} is {size(self._data.shape[1:])} "
+                               f"(after any --downscale); the frames of a capture must share one size")
+        if self.n == self.capacity:
+            raise ValueError(f"FrameStack: more than its capacity of {self.capacity} frames")
+        self._data[self.n] = frame
+        self.n += 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    def array(self) -> np.ndarray:
+        """The frames so far ``[n, ...]`` (the buffer itself when full, else a copy of its rows)."""
+        if self._data is None:
+            raise ValueError("FrameStack: no frames")
+        return self._data if self.n == self.capacity else self._data[: self.n].copy()
 
 
 def scale_intrinsics(intrinsics: np.ndarray, factor: int) -> np.ndarray:

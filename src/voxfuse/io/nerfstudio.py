@@ -25,7 +25,7 @@ import numpy as np
 from ..conventions import opencv_from_opengl_pose
 from ..errors import VoxfuseError
 from ..types import Capture
-from .common import (holdout_splits, json_int, json_list, json_number, json_object, json_text, json_vector, matrix4,
+from .common import (FrameStack, holdout_splits, json_int, json_list, json_number, json_object, json_text, json_vector, matrix4,
                      read_json, scale_intrinsics)
 from .euroc import read_euroc_imu
 from .images import downscale_depth, downscale_image, read_depth, read_mask, read_rgb
@@ -89,7 +89,8 @@ def load_nerfstudio(path: Path, downscale: int = 1, skip_missing: bool = False) 
     background = None
     if meta.get("background") is not None:
         background = json_vector(meta["background"], str(meta_path), "background", 3).astype(np.float32)
-    images, depths, masks, intr, dist, poses, stamps, names = [], [], [], [], [], [], [], []
+    images, depths, masks = FrameStack(len(frames), "image"), FrameStack(len(frames), "depth"), FrameStack(len(frames), "mask")
+    intr, dist, poses, stamps, names = [], [], [], [], []
     for k, fr in enumerate(frames):
         where = f"{meta_path} frame {k}"
         fr = json_object(fr, where)
@@ -103,19 +104,19 @@ def load_nerfstudio(path: Path, downscale: int = 1, skip_missing: bool = False) 
             raise VoxfuseError(f"{img_path}: image is {w}x{h} but transforms.json says {exp_w}x{exp_h}")
         intr.append(scale_intrinsics(_intrinsics(meta, fr, w, h, where), downscale))
         dist.append([json_number(fr.get(key, meta.get(key, 0.0)), where, key) for key in DISTORTION_KEYS])
-        images.append(downscale_image(img, downscale))
+        images.append(downscale_image(img, downscale), img_path)
         if "depth_file_path" in fr:
             dpath = folder / json_text(fr["depth_file_path"], where, "depth_file_path")
             depth = read_depth(dpath, depth_scale, depth_invalid)
             if depth.shape != (h, w):
                 raise VoxfuseError(f"{dpath}: depth is {depth.shape[1]}x{depth.shape[0]} but the image is {w}x{h}")
-            depths.append(downscale_depth(depth, downscale))
+            depths.append(downscale_depth(depth, downscale), dpath)
         if "mask_path" in fr:
             mpath = folder / json_text(fr["mask_path"], where, "mask_path")
             mask = read_mask(mpath)
             if mask.shape != (h, w):
                 raise VoxfuseError(f"{mpath}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is {w}x{h}")
-            masks.append(downscale_depth(mask, downscale))
+            masks.append(downscale_depth(mask, downscale), mpath)
         pose = matrix4(fr["transform_matrix"], where)
         poses.append(opencv_from_opengl_pose(pose) if axes == "opengl" else pose)
         if "timestamp" in fr:
@@ -128,9 +129,6 @@ def load_nerfstudio(path: Path, downscale: int = 1, skip_missing: bool = False) 
         raise VoxfuseError(f"{meta_path}: only {len(masks)} of {n} frames have 'mask_path'")
     if stamps and len(stamps) != n:
         raise VoxfuseError(f"{meta_path}: only {len(stamps)} of {n} frames have 'timestamp'")
-    shapes = {im.shape for im in images}
-    if len(shapes) != 1:
-        raise VoxfuseError(f"{meta_path}: images have different sizes {sorted(shapes)}")
     splits = holdout_splits(n)
     if "train_filenames" in meta and "test_filenames" in meta:
         by_name = {str(Path(fr["file_path"])): i for i, fr in enumerate(frames)}
@@ -151,11 +149,11 @@ def load_nerfstudio(path: Path, downscale: int = 1, skip_missing: bool = False) 
         imu_from_cam = matrix4(meta.get("imu_from_cam", np.eye(4).tolist()), f"{meta_path} imu_from_cam")
         gravity = json_vector(meta.get("gravity_world", [0.0, 0.0, -9.81]), str(meta_path), "gravity_world", 3)
     return Capture(
-        images=np.stack(images),
+        images=images.array(),
         intrinsics=np.stack(intr),
         world_from_cam=np.stack(poses),
-        depths=np.stack(depths) if depths else None,
-        masks=np.stack(masks) if masks else None,
+        depths=depths.array() if len(depths) else None,
+        masks=masks.array() if len(masks) else None,
         distortion=distortion if np.any(distortion) else None,
         timestamps=np.array(stamps) if stamps else None,
         splits=splits,

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import VoxfuseError
 from ..types import Capture
-from .common import holdout_splits, scale_intrinsics
+from .common import FrameStack, holdout_splits, scale_intrinsics
 from .images import downscale_depth, downscale_image, read_depth, read_rgb
 
 DEFAULT_K = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
@@ -44,7 +44,8 @@ def load_7scenes(folder: Path, downscale: int = 1) -> Capture:
     k_path = folder / "camera-intrinsics.txt"
     K = _read_matrix(k_path, (3, 3)) if k_path.exists() else DEFAULT_K
     base = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-    images, depths, poses, names = [], [], [], []
+    images, depths = FrameStack(len(pose_files), "image"), FrameStack(len(pose_files), "depth")
+    poses, names = [], []
     for pose_path in pose_files:
         stem = pose_path.name[: -len(".pose.txt")]
         color = folder / f"{stem}.color.jpg"
@@ -57,16 +58,16 @@ def load_7scenes(folder: Path, downscale: int = 1) -> Capture:
                 f"{folder / (stem + '.depth.png')}: depth is {depth.shape[1]}x{depth.shape[0]} "
                 f"but {color.name} is {img.shape[1]}x{img.shape[0]}"
             )
-        images.append(downscale_image(img, downscale))
-        depths.append(downscale_depth(depth, downscale))
+        images.append(downscale_image(img, downscale), color)
+        depths.append(downscale_depth(depth, downscale), folder / f"{stem}.depth.png")
         poses.append(_read_matrix(pose_path, (4, 4)))
         names.append(stem)
     n = len(images)
     return Capture(
-        images=np.stack(images),
+        images=images.array(),
         intrinsics=np.tile(scale_intrinsics(base, downscale), (n, 1)),
         world_from_cam=np.stack(poses),
-        depths=np.stack(depths),
+        depths=depths.array(),
         splits=holdout_splits(n),
         frame_names=names,
         source=f"7scenes:{folder}",

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import VoxfuseError
 from ..types import Capture, ImuSamples
-from .common import holdout_splits, read_numeric_rows, read_text_lines, rotations_from_quaternions, scale_intrinsics
+from .common import FrameStack, holdout_splits, read_numeric_rows, read_text_lines, rotations_from_quaternions, scale_intrinsics
 from .images import downscale_depth, downscale_image, read_depth, read_rgb
 
 ASSOCIATION_TOLERANCE_S = 0.02
@@ -117,21 +117,21 @@ def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
     if len(keep) == 0:
         raise VoxfuseError(f"{folder}: no colour frame has depth and a pose within {ASSOCIATION_TOLERANCE_S} s")
     base = next((v for k, v in INTRINSICS.items() if k in folder.name), DEFAULT_INTRINSICS)
-    images, depths = [], []
+    images, depths = FrameStack(len(keep), "image"), FrameStack(len(keep), "depth")
     for i in keep:
         img = read_rgb(rgb_files[i])
         depth = read_depth(depth_files[d_idx[i]], TUM_DEPTH_METRES_PER_UNIT)
         if depth.shape != img.shape[:2]:
             raise VoxfuseError(f"{depth_files[d_idx[i]]}: depth is {depth.shape[::-1]} but {rgb_files[i].name} is {img.shape[1::-1]}")
-        images.append(downscale_image(img, downscale))
-        depths.append(downscale_depth(depth, downscale))
+        images.append(downscale_image(img, downscale), rgb_files[i])
+        depths.append(downscale_depth(depth, downscale), depth_files[d_idx[i]])
     imu = read_tum_accelerometer(folder / "accelerometer.txt") if (folder / "accelerometer.txt").is_file() else None
     n = len(keep)
     return Capture(
-        images=np.stack(images),
+        images=images.array(),
         intrinsics=np.tile(scale_intrinsics(base, downscale), (n, 1)),
         world_from_cam=gt_pose[p_idx[keep]],
-        depths=np.stack(depths),
+        depths=depths.array(),
         timestamps=rgb_t[keep],
         splits=holdout_splits(n),
         frame_names=[rgb_files[i].stem for i in keep],
