@@ -38,7 +38,9 @@ Not tuned on a validation split: TRIM_FLOOR (0.25 rather than 0.1) and TRIM_SETT
 chosen from four fits of a toy capture (a box and a ball, 24 views of 24x24 pixels, 3 transient
 occluders, ``tests/test_robust.py``'s scene), scored on its clean held-out frames (plain fit 18.7 dB;
 trimmed: 18.5 dB without the settling, 19.3 dB with it, 19.8 dB with the floor 0.25; the clean
-capture 22.0 dB).
+capture 22.0 dB). The warm-up itself was re-checked on two validation chairs (ShapeNet 341e24df and
+341fcdd8, 3 transient occluders, 300 iterations, docs/validation.md): trimming from the first growth
+or from iteration 0 instead scored 2.4-4.0 and 3.2-5.0 dB lower on their clean held-out frames.
 """
 
 from __future__ import annotations
