@@ -258,6 +258,19 @@ def test_the_finish_restarts_from_a_coarse_grid_over_a_generous_cube():
     assert len(mapper.round(0.01)) == MapperConfig().steps_per_round  # the coarse phase trains
 
 
+def test_the_finish_restarts_for_an_object_seen_from_outside_not_for_a_room():
+    cfg = stream_run_config(preset("tiny"))
+    outside = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False)
+    outside.add(wall_keyframe(0, pose(0.0)))  # the box is around the wall 2 m ahead: the camera is outside it
+    assert outside.finish_restarts()
+    room = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False, bbox=np.array([[-3.0, -3.0, -1.0], [3.0, 3.0, 3.0]]))
+    room.add(wall_keyframe(0, pose(0.0)))  # the camera stands inside the box
+    assert not room.finish_restarts()
+    off = Mapper(cfg, MapperConfig(finish_box_scale=0.0), 48, 64, has_depth=True, has_mask=False)
+    off.add(wall_keyframe(0, pose(0.0)))
+    assert not off.finish_restarts()
+
+
 def test_the_box_grows_when_the_camera_turns_toward_new_space():
     cfg = stream_run_config(preset("tiny"))
     mapper = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False)
@@ -397,6 +410,18 @@ def test_mapping_runs_nicer_than_tracking_while_frames_arrive():
     worker.join()
     assert seen["mapping"] == seen["pool"] == min(19, seen["before"] + 5)
     assert seen["after"] == (seen["before"] if os.geteuid() == 0 else seen["mapping"])
+
+
+def test_mapping_leaves_tracking_a_core_while_frames_arrive(monkeypatch):
+    import os
+
+    from voxfuse.online.stream import mapping_threads
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    assert mapping_threads(StreamConfig(), streaming=True) == 3 and mapping_threads(StreamConfig(), streaming=False) == 4
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert mapping_threads(StreamConfig(), streaming=True) == 1  # never none
+    assert mapping_threads(StreamConfig(torch_threads=2), streaming=True) == 2  # --threads sets both
 
 
 class InterruptingPoses(GivenPoses):

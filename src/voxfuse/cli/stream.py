@@ -67,7 +67,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--window", type=options.count(1, 1000), default=m.window, metavar="K", help=f"newest keyframes in every mapping round (default {m.window})")
     p.add_argument("--replay", type=options.count(0, 1000), default=m.replay, metavar="K",
                    help=f"older keyframes revisited in every mapping round (default {m.replay})")
-    p.add_argument("--threads", type=options.threads(), metavar="N", help="threads for mapping's torch and numba kernels (default: as set)")
+    p.add_argument("--threads", type=options.threads(), metavar="N", help="threads for mapping's torch and numba kernels (default: the CPUs less one while frames "
+                   "arrive, so tracking keeps a core, then all of them for the final refinement)")
     p.add_argument("--mapping-nice", type=options.count(0, 19), default=10, metavar="N",
                    help="run mapping N steps nicer than tracking, so that on a busy CPU tracking keeps up and mapping "
                    "gets what is left (default 10; 0 = same priority)")

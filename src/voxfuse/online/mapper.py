@@ -20,9 +20,10 @@
   budget: vertices inside the old box take its trilinear values, new space starts empty (the
   value of an untrained grid), not with the old border values that
   :meth:`VoxelField.resampled` would copy outwards.
-* **Finish** (:meth:`Mapper.restart_coarse`): once every keyframe is in, the final refinement
-  restarts from the coarse grid over a generous cube, with the trainer's whole schedule and box
-  tightening, as an offline fit runs.
+* **Finish** (:meth:`Mapper.restart_coarse`): once every keyframe is in, the final refinement of an
+  object seen from outside restarts from the coarse grid over a generous cube, with the trainer's
+  whole schedule and box tightening, as an offline fit runs; a room (the cameras inside the box,
+  :meth:`Mapper.finish_restarts`) keeps refining its streamed grid.
 """
 
 from __future__ import annotations
@@ -66,6 +67,10 @@ class MapperConfig:
     # longest side (Mapper.restart_coarse; 0 = keep refining the streamed grid). Chosen on two
     # procedural validation chairs (F 0.653 -> 0.681, 0.951 -> 0.990).
     finish_box_scale: float = 1.6
+    # ... for captures that look at an object from outside; where more than this fraction of the
+    # keyframes' cameras are inside the box (a room), the finish keeps refining the streamed grid:
+    # restarting cost redkitchen 0.34 cm of depth error in a 30 s finish.
+    restart_inside_fraction: float = 0.5
 
 
 @dataclass
@@ -339,6 +344,16 @@ class Mapper:
         self.state.it_at_growth = self.state.it
         self.cfg = RunConfig.from_dict(self.cfg.to_dict())
         self.cfg.train = dataclasses.replace(self.cfg.train, tighten_alpha=TrainConfig().tighten_alpha)
+
+    def finish_restarts(self) -> bool:
+        """Whether the finish restarts from the coarse grid (:meth:`restart_coarse`): on when
+        ``finish_box_scale > 0`` and at most ``restart_inside_fraction`` of the keyframes' camera
+        centres lie inside the box (an object seen from outside, not a room seen from within)."""
+        if self.mcfg.finish_box_scale <= 0 or self.state is None:
+            return False
+        field, centres = self.state.scene.field, self.store.world_from_cam[: self.store.n, :3, 3]
+        inside = np.all((centres >= field.lo) & (centres <= field.hi), axis=1)
+        return float(inside.mean()) <= self.mcfg.restart_inside_fraction
 
     def stream_progress(self) -> float:
         return min(self.state.it / self.mcfg.schedule_iters, self.mcfg.stream_progress_cap)

@@ -82,7 +82,11 @@ class StreamConfig:
     finish_seconds: float = 30.0  # refinement over all keyframes after the last frame
     checkpoint_every_s: float = 10.0
     viewer_every_s: float = 1.0
-    torch_threads: int | None = None  # mapping's torch/numba threads (None: leave as they are)
+    # Mapping's torch/numba threads. None: while frames arrive, one fewer than the CPUs this process
+    # may use (tracking keeps a core: the 256x256 chair with tracked poses on 2 cores had 36 of 300
+    # frames late with one mapping thread against 159-169 with two), then all of them for the final
+    # refinement. A number sets both.
+    torch_threads: int | None = None
     # While frames arrive, mapping's threads run this much nicer than tracking (Linux thread
     # priorities), so that on a busy CPU tracking keeps up and mapping takes what is left; the
     # final refinement gets the priority back where the system allows it; 0 = same priority.
@@ -276,9 +280,16 @@ def _thread_ids() -> list[int]:
         return []
 
 
-def _set_threads(n: int | None) -> None:
-    if n is None:
-        return
+def mapping_threads(scfg: StreamConfig, streaming: bool) -> int:
+    """Mapping's thread count (see ``StreamConfig.torch_threads``): the given one, else the usable
+    CPUs, less one for tracking while frames arrive. Example: 2 CPUs -> 1 while streaming, 2 after."""
+    if scfg.torch_threads:
+        return scfg.torch_threads
+    cpus = len(os.sched_getaffinity(0))
+    return max(1, cpus - 1) if streaming else cpus
+
+
+def _set_threads(n: int) -> None:
     import numba
     import torch
 
@@ -327,7 +338,7 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
     stream_t0 = time.perf_counter()
     try:
         compile_seconds = compile_kernels(warmup_capture(has_depth, has_mask), cfg)
-        _set_threads(scfg.torch_threads)
+        _set_threads(mapping_threads(scfg, streaming=True))
         sys.setswitchinterval(0.001)  # hand the GIL to tracking quickly between mapping's Python steps
         stream_t0 = time.perf_counter()
         loop.t0 = stream_t0
@@ -335,6 +346,7 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
         loop.run_stream()
         stream_seconds = time.perf_counter() - stream_t0
         restore_priority()  # tracking is done: the final refinement may use the whole CPU
+        _set_threads(mapping_threads(scfg, streaming=False))
         if not shared.errors:
             loop.finish()
     except KeyboardInterrupt:
@@ -444,13 +456,13 @@ class _MappingLoop:
 
     def finish(self) -> None:
         """Refine over all keyframes: restarted from the coarse grid (:meth:`Mapper.restart_coarse`,
-        progress from 0 to 1) unless ``finish_box_scale`` is 0 (progress from where the stream left
-        it to 1)."""
+        progress from 0 to 1) where :meth:`Mapper.finish_restarts` says so, else progress from where
+        the stream left it to 1."""
         m = self.mapper
         if m.state is None or self.scfg.finish_seconds <= 0:
             return
         p0 = m.stream_progress()
-        if m.mcfg.finish_box_scale > 0:
+        if m.finish_restarts():
             m.restart_coarse()
             p0 = 0.0
         t0 = time.perf_counter()
