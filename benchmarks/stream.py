@@ -25,7 +25,7 @@ from _common import SHARED_DATA, machine, require, run_measured, write_json
 CHAIR = "03001627/341c9b0583d31770492d9da2668ec34c/models/model_normalized.obj"
 STREAM_KEYS = ("frames", "frames_late", "tracking_latency_p95_s", "tracking_latency_mean_s", "keyframes",
                "mapping_iterations", "mapping_iterations_while_streaming", "stream_seconds", "finish_seconds",
-               "wall_seconds", "frames_failed", "status_counts", "grid_shape", "keyframe_memory_mb")
+               "wall_seconds", "frames_failed", "status_counts", "grid_shape", "keyframe_memory_mb", "finish_restarted")
 
 
 def load_average() -> list[float]:

@@ -260,12 +260,17 @@ def test_the_finish_restarts_from_a_coarse_grid_over_a_generous_cube():
 
 def test_the_finish_restarts_for_an_object_seen_from_outside_not_for_a_room():
     cfg = stream_run_config(preset("tiny"))
+    object_depth = np.zeros((48, 64), np.float32)
+    object_depth[16:32, 24:40] = 2.0  # a 0.6 m patch 2 m ahead: the camera is far outside its cube
     outside = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False)
-    outside.add(wall_keyframe(0, pose(0.0)))  # the box is around the wall 2 m ahead: the camera is outside it
+    outside.add(Keyframe(0, "object", 0.0, np.full((48, 64, 3), 0.3, np.float32), object_depth, None, K, None, pose(0.0)))
     assert outside.finish_restarts()
-    room = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False, bbox=np.array([[-3.0, -3.0, -1.0], [3.0, 3.0, 3.0]]))
-    room.add(wall_keyframe(0, pose(0.0)))  # the camera stands inside the box
+    room = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False, bbox=np.array([[-3.0, -3.0, 0.5], [3.0, 3.0, 3.0]]))
+    room.add(wall_keyframe(0, pose(0.0)))  # the camera is outside the box but inside the restart's cube
     assert not room.finish_restarts()
+    wall = Mapper(cfg, MapperConfig(), 48, 64, has_depth=True, has_mask=False)
+    wall.add(wall_keyframe(0, pose(0.0)))  # a wall filling the view: its cube (1.6 x 2.8 m) holds the camera
+    assert not wall.finish_restarts()
     off = Mapper(cfg, MapperConfig(finish_box_scale=0.0), 48, 64, has_depth=True, has_mask=False)
     off.add(wall_keyframe(0, pose(0.0)))
     assert not off.finish_restarts()

@@ -22,7 +22,7 @@
   :meth:`VoxelField.resampled` would copy outwards.
 * **Finish** (:meth:`Mapper.restart_coarse`): once every keyframe is in, the final refinement of an
   object seen from outside restarts from the coarse grid over a generous cube, with the trainer's
-  whole schedule and box tightening, as an offline fit runs; a room (the cameras inside the box,
+  whole schedule and box tightening, as an offline fit runs; a room (the cameras inside that cube,
   :meth:`Mapper.finish_restarts`) keeps refining its streamed grid.
 """
 
@@ -68,8 +68,8 @@ class MapperConfig:
     # procedural validation chairs (F 0.653 -> 0.681, 0.951 -> 0.990).
     finish_box_scale: float = 1.6
     # ... for captures that look at an object from outside; where more than this fraction of the
-    # keyframes' cameras are inside the box (a room), the finish keeps refining the streamed grid:
-    # restarting cost redkitchen 0.34 cm of depth error in a 30 s finish.
+    # keyframes' cameras would be inside that cube (a room seen from within), the finish keeps
+    # refining the streamed grid: restarting cost redkitchen 0.3 cm of depth error in a 30 s finish.
     restart_inside_fraction: float = 0.5
 
 
@@ -336,7 +336,7 @@ class Mapper:
         in, the coarse phase over a generous box and the tightening at each growth are what the
         offline fit has and the streamed fine grid lacked (chair: F 0.80 -> 0.94, docs/benchmarks.md)."""
         field = self.state.scene.field
-        centre, half = 0.5 * (field.lo + field.hi), 0.5 * self.mcfg.finish_box_scale * float(np.max(field.hi - field.lo))
+        centre, half = self._restart_cube()
         coarse = expanded_field(field, centre - half, centre + half, self.cfg.grid.n_voxels_start)
         coarse.use_decoder = False
         self.state.grown = 0
@@ -348,12 +348,20 @@ class Mapper:
     def finish_restarts(self) -> bool:
         """Whether the finish restarts from the coarse grid (:meth:`restart_coarse`): on when
         ``finish_box_scale > 0`` and at most ``restart_inside_fraction`` of the keyframes' camera
-        centres lie inside the box (an object seen from outside, not a room seen from within)."""
+        centres lie inside the restart's cube (an object seen from outside, not a room seen from
+        within)."""
         if self.mcfg.finish_box_scale <= 0 or self.state is None:
             return False
-        field, centres = self.state.scene.field, self.store.world_from_cam[: self.store.n, :3, 3]
-        inside = np.all((centres >= field.lo) & (centres <= field.hi), axis=1)
+        centre, half = self._restart_cube()
+        centres = self.store.world_from_cam[: self.store.n, :3, 3]
+        inside = np.all(np.abs(centres - centre) <= half, axis=1)
         return float(inside.mean()) <= self.mcfg.restart_inside_fraction
+
+    def _restart_cube(self) -> tuple[np.ndarray, float]:
+        """Centre and half side of the cube :meth:`restart_coarse` starts over: ``finish_box_scale``
+        times the box's longest side, about its centre."""
+        field = self.state.scene.field
+        return 0.5 * (field.lo + field.hi), 0.5 * self.mcfg.finish_box_scale * float(np.max(field.hi - field.lo))
 
     def stream_progress(self) -> float:
         return min(self.state.it / self.mcfg.schedule_iters, self.mcfg.stream_progress_cap)

@@ -389,6 +389,7 @@ class _MappingLoop:
         self.iterations_in_stream = 0
         self.finish_iterations = 0
         self.finish_s = 0.0
+        self.finish_restarted = False
         self._last_save = self._last_view = self._last_status = time.perf_counter()
 
     def take_keyframes(self, block: bool) -> bool:
@@ -462,7 +463,8 @@ class _MappingLoop:
         if m.state is None or self.scfg.finish_seconds <= 0:
             return
         p0 = m.stream_progress()
-        if m.finish_restarts():
+        self.finish_restarted = m.finish_restarts()
+        if self.finish_restarted:
             m.restart_coarse()
             p0 = 0.0
         t0 = time.perf_counter()
@@ -518,6 +520,7 @@ def _summary(shared: _Shared, mapper: Mapper, loop: _MappingLoop, source, tracke
         "mapping_iterations_while_streaming": loop.iterations_in_stream,
         "finish_seconds": round(loop.finish_s, 2),
         "finish_iterations": loop.finish_iterations,
+        "finish_restarted": loop.finish_restarted,
         "compile_seconds": round(compile_seconds, 2),
         "train_psnr": None if loop.ema is None else round(psnr_from_mse(loop.ema), 3),
         "grid_shape": None if st is None else list(st.scene.field.shape),
