@@ -48,6 +48,14 @@ class OdometryTracking:
         self._imu_gyro: list[np.ndarray] = []
         self._imu_accel: list[np.ndarray] = []
         self.model: LocalModel | None = None
+        # The TSDF model is allocated before the stream starts where the source says the frames'
+        # size and intrinsics (16384 blocks: about 27 ms, which made the first frame of a 15 Hz
+        # stream late); the first frame takes it if its camera matches.
+        index = getattr(source, "index", None)
+        self._ready_model = None
+        if index is not None and index.n_frames:
+            self._ready_model = (np.asarray(index.intrinsics[0], np.float64), (index.height, index.width),
+                                 LocalModel(index.intrinsics[0], index.height, index.width, self.cfg.odometry))
         self.graph: InertialGraph | None = None
         self.poses: list[np.ndarray] = []
         self.times: list[float] = []
@@ -127,7 +135,11 @@ class OdometryTracking:
     def _first(self, frame: Frame, image, n_valid: int) -> TrackedPose:
         pose0 = np.eye(4) if frame.world_from_cam is None else np.asarray(frame.world_from_cam, np.float64)
         h, w = frame.depth.shape
-        self.model = LocalModel(frame.intrinsics, h, w, self.cfg.odometry)
+        ready, self._ready_model = self._ready_model, None
+        if ready is not None and ready[1] == (h, w) and np.allclose(ready[0], frame.intrinsics):
+            self.model = ready[2]
+        else:
+            self.model = LocalModel(frame.intrinsics, h, w, self.cfg.odometry)
         self.model.integrate(image, pose0)
         self.kf = {"key": 0, "pose": pose0, "ref": self.model.render(pose0), "n_valid": n_valid}
         self.poses, self.times = [pose0], [float(frame.timestamp)]
