@@ -97,6 +97,31 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_c
         assert torch.equal(x, y)
 
 
+def test_train_frames_share_one_camera_and_consecutive_targets_without_copies(tiny_capture):
+    """One camera for all frames: the directions are one frame's, viewed F times; a consecutive
+    run of frames: the colour targets are the capture's memory. Either way the rays and targets
+    are those of the frames one by one (the obvious per-frame construction)."""
+    from voxfuse.camera import camera_dirs
+
+    def check(data, capture, idx):
+        for row, i in enumerate(idx):
+            ref = camera_dirs(capture.intrinsics[i], capture.height, capture.width).reshape(-1, 3)
+            np.testing.assert_allclose(data.dirs_cam[row].numpy(), ref, atol=1e-6)
+            np.testing.assert_array_equal(data.rgb[row].numpy(), capture.images[i].reshape(-1, 3))
+            np.testing.assert_array_equal(data.depth[row].numpy(), capture.depths[i].reshape(-1))
+
+    run = np.arange(3, 9)
+    data = trainer.TrainFrames.from_capture(tiny_capture, run)
+    assert data.dirs_cam.stride(0) == 0 and np.shares_memory(data.rgb.numpy(), tiny_capture.images)
+    check(data, tiny_capture, run)
+    scattered = tiny_capture.splits["train"]
+    check(trainer.TrainFrames.from_capture(tiny_capture, scattered), tiny_capture, scattered)
+    zoomed = dataclasses.replace(tiny_capture, intrinsics=tiny_capture.intrinsics * np.linspace(1.0, 1.5, tiny_capture.n_frames)[:, None])
+    data = trainer.TrainFrames.from_capture(zoomed, run)
+    assert data.dirs_cam.stride(0) != 0  # per-frame cameras: per-frame directions
+    check(data, zoomed, run)
+
+
 def test_growth_tightens_the_box_and_keeps_values(tiny_capture):
     cfg = tiny_config(100)
     state = trainer.initial_state(tiny_capture, cfg)

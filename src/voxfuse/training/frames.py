@@ -24,12 +24,21 @@ def _tensor(a, dtype=np.float32) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a, dtype=dtype))
 
 
+def _rows(idx: np.ndarray):
+    """``idx`` as a slice when it is a run of consecutive frames (Blender's train split, the first
+    frames of its files), so that the targets share the capture's memory instead of copying it
+    (lego at 400x400: 183 MiB), else as it is (fancy indexing copies)."""
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
+
+
 @dataclass
 class TrainFrames:
     """The training frames of a capture: targets and camera directions per pixel.
 
     frame_ids: capture frame index of each row ``[F]``; dirs_cam: ``[F, H*W, 3]`` unit directions
-    in the camera; rgb ``[F, H*W, 3]``; depth ``[F, H*W]`` z-depth (0 = invalid) or None; mask
+    in the camera (one frame's, viewed F times, when all frames share one camera); rgb ``[F, H*W, 3]``; depth ``[F, H*W]`` z-depth (0 = invalid) or None; mask
     ``[F, H*W]`` bool or None; world_from_cam: the given poses ``[F, 4, 4]`` (float64 numpy).
     """
 
@@ -44,15 +53,21 @@ class TrainFrames:
     def from_capture(cls, capture: Capture, indices, use_masks: bool = True) -> "TrainFrames":
         idx = np.asarray(indices, np.int64)
         h, w = capture.height, capture.width
-        dirs = np.stack([
-            camera_dirs(capture.intrinsics[i], h, w, None if capture.distortion is None else capture.distortion[i]).reshape(-1, 3)
-            for i in idx
-        ])
-        depth = None if capture.depths is None else _tensor(capture.depths[idx].reshape(len(idx), -1))
+        dist = capture.distortion
+        if np.all(capture.intrinsics[idx] == capture.intrinsics[idx[:1]]) and (dist is None or np.all(dist[idx] == dist[idx[:1]])):
+            # one camera for all frames: one array of directions, viewed F times (lego 400x400: 183 MiB saved)
+            one = camera_dirs(capture.intrinsics[idx[0]], h, w, None if dist is None else dist[idx[0]]).reshape(1, -1, 3)
+            dirs_cam = _tensor(one).expand(len(idx), -1, -1)
+        else:
+            dirs_cam = _tensor(np.stack([
+                camera_dirs(capture.intrinsics[i], h, w, None if dist is None else dist[i]).reshape(-1, 3) for i in idx
+            ]))
+        pick = _rows(idx)
+        depth = None if capture.depths is None else _tensor(capture.depths[pick].reshape(len(idx), -1))
         mask = None
         if use_masks and capture.masks is not None:
-            mask = torch.from_numpy(np.ascontiguousarray(capture.masks[idx].reshape(len(idx), -1)))
-        return cls(idx, _tensor(dirs), _tensor(capture.images[idx].reshape(len(idx), -1, 3)), depth, mask,
+            mask = torch.from_numpy(np.ascontiguousarray(capture.masks[pick].reshape(len(idx), -1)))
+        return cls(idx, dirs_cam, _tensor(capture.images[pick].reshape(len(idx), -1, 3)), depth, mask,
                    np.asarray(capture.world_from_cam[idx], np.float64))
 
     @property
