@@ -38,8 +38,9 @@ class TrainFrames:
     """The training frames of a capture: targets and camera directions per pixel.
 
     frame_ids: capture frame index of each row ``[F]``; dirs_cam: ``[F, H*W, 3]`` unit directions
-    in the camera (one frame's, viewed F times, when all frames share one camera); rgb ``[F, H*W, 3]``; depth ``[F, H*W]`` z-depth (0 = invalid) or None; mask
-    ``[F, H*W]`` bool or None; world_from_cam: the given poses ``[F, 4, 4]`` (float64 numpy).
+    in the camera (one frame's, viewed F times, when all frames share one camera); rgb ``[F, H*W,
+    3]``; depth ``[F, H*W]`` z-depth (0 = invalid) or None; mask ``[F, H*W]`` bool or None;
+    world_from_cam: the given poses ``[F, 4, 4]`` (float64 numpy).
     """
 
     frame_ids: np.ndarray
@@ -54,7 +55,9 @@ class TrainFrames:
         idx = np.asarray(indices, np.int64)
         h, w = capture.height, capture.width
         dist = capture.distortion
-        if np.all(capture.intrinsics[idx] == capture.intrinsics[idx[:1]]) and (dist is None or np.all(dist[idx] == dist[idx[:1]])):
+        one_camera = len(idx) > 0 and np.all(capture.intrinsics[idx] == capture.intrinsics[idx[:1]]) and (
+            dist is None or np.all(dist[idx] == dist[idx[:1]]))
+        if one_camera:
             # one camera for all frames: one array of directions, viewed F times (lego 400x400: 183 MiB saved)
             one = camera_dirs(capture.intrinsics[idx[0]], h, w, None if dist is None else dist[idx[0]]).reshape(1, -1, 3)
             dirs_cam = _tensor(one).expand(len(idx), -1, -1)
