@@ -83,7 +83,7 @@ class StreamConfig:
     checkpoint_every_s: float = 10.0
     viewer_every_s: float = 1.0
     # Mapping's torch/numba threads. None: while frames arrive, one fewer than the CPUs this process
-    # may use (tracking keeps a core: the 256x256 chair with tracked poses on 2 cores had 11-81 of
+    # may use (tracking keeps a core: the 256x256 chair with tracked poses on 2 cores had 11-134 of
     # 300 frames late so, 111-169 with two mapping threads throughout), then all of them for the
     # final refinement. A number sets both.
     torch_threads: int | None = None
