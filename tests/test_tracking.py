@@ -24,7 +24,8 @@ from voxfuse.io import load_capture
 from voxfuse.io.euroc import write_euroc_imu
 from voxfuse.io.tum import read_tum_trajectory
 from voxfuse.poses.odometry import (LocalModel, OdometryConfig, align, constrained_directions, count_valid_depth,
-                                    image_array, point_to_plane_information, pyramid_levels, rgbd_image)
+                                    image_array, point_to_plane_information, point_to_plane_information_reference,
+                                    pyramid_levels, rgbd_image)
 from voxfuse.poses.tracker import (TrackerConfig, _right_information, _to_imu_information, constant_velocity,
                                    motion_model, rotation_angle_deg, track)
 from voxfuse.sim import procedural
@@ -106,6 +107,23 @@ def test_point_to_plane_information_of_a_rendered_scene_constrains_all_direction
     info, n = point_to_plane_information(depth, depth, capture.intrinsics[0], np.eye(4), 0.07, 5.0)
     assert n > 0.5 * count_valid_depth(depth, OdometryConfig(depth_max=5.0))
     assert constrained_directions(info, float(np.median(depth[depth > 0])), 1e-4) == 6
+
+
+def test_point_to_plane_information_kernel_equals_its_reference(capture):
+    """The numba pass against the numpy reference: two different frames of a rendered scene at a
+    small misalignment, with holes in both depths and points beyond depth_max (every branch:
+    invalid source, behind / outside the reference, border, invalid neighbours, too far apart)."""
+    rng = np.random.default_rng(0)
+    src, tgt = capture.depths[1].copy(), capture.depths[2].copy()
+    src[rng.random(src.shape) < 0.1] = 0.0
+    tgt[rng.random(tgt.shape) < 0.1] = 0.0
+    ref_from_cam = np.linalg.inv(capture.world_from_cam[2]) @ capture.world_from_cam[1]
+    ref_from_cam[:3, 3] += [0.01, -0.02, 0.015]
+    for depth_max in (5.0, float(np.median(src[src > 0]))):
+        fast, n_fast = point_to_plane_information(src, tgt, capture.intrinsics[0], ref_from_cam, 0.07, depth_max)
+        slow, n_slow = point_to_plane_information_reference(src, tgt, capture.intrinsics[0], ref_from_cam, 0.07, depth_max)
+        assert n_fast == n_slow > 50
+        np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-12 * np.abs(slow).max())
 
 
 def test_pyramid_levels():

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import open3d as o3d
 
@@ -109,6 +110,88 @@ class Alignment:
 
 def point_to_plane_information(source_depth: np.ndarray, target_depth: np.ndarray, intrinsics, ref_from_cam: np.ndarray,
                                depth_diff: float, depth_max: float) -> tuple[np.ndarray, int]:
+    """:func:`point_to_plane_information_reference` in one numba pass over the source pixels (the
+    normals computed where a point lands, partial sums per image row): 11 ms -> about 1 ms per
+    256x256 frame, two thirds of the tracker's time there. Equal to the reference up to the order
+    of the float64 sums (tests/test_odometry.py)."""
+    fx, fy, cx, cy = (float(v) for v in np.asarray(intrinsics, np.float64))
+    src = np.ascontiguousarray(source_depth, np.float64)
+    tgt = np.ascontiguousarray(target_depth, np.float64)
+    rows = np.zeros((src.shape[0], 22), np.float64)
+    _information_rows(src, tgt, fx, fy, cx, cy, np.ascontiguousarray(ref_from_cam, np.float64), float(depth_diff),
+                      float(depth_max), rows)
+    total = rows.sum(0)
+    info = np.zeros((6, 6))
+    info[np.triu_indices(6)] = total[:21]
+    info = info + np.triu(info, 1).T
+    return info, int(round(total[21]))
+
+
+@nb.njit(inline="always")
+def _target_point(tgt, r, c, fx, fy, cx, cy):
+    z = tgt[r, c]
+    return (c + 0.5 - cx) / fx * z, (r + 0.5 - cy) / fy * z, z
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _information_rows(src, tgt, fx, fy, cx, cy, T, depth_diff, depth_max, out):
+    """Per source row ``r``: ``out[r, :21]`` the upper triangle (row-major) of ``sum J J^T`` over its
+    matched pixels and ``out[r, 21]`` their count (see :func:`point_to_plane_information_reference`)."""
+    h, w = src.shape
+    th, tw = tgt.shape
+    for r in nb.prange(h):
+        acc = np.zeros(22)
+        jac = np.zeros(6)
+        for c in range(w):
+            z = src[r, c]
+            if not (z > 0.0 and z <= depth_max):
+                continue
+            x, y = (c + 0.5 - cx) / fx * z, (r + 0.5 - cy) / fy * z
+            qx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+            qy = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+            qz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+            if qz <= 0.0:
+                continue
+            col, row = int(np.floor(fx * qx / qz + cx)), int(np.floor(fy * qy / qz + cy))
+            if col < 1 or col > tw - 2 or row < 1 or row > th - 2:  # no normal on the border
+                continue
+            ok = True
+            for rr, cc in ((row, col + 1), (row, col - 1), (row + 1, col), (row - 1, col)):
+                d = tgt[rr, cc]
+                if not (d > 0.0 and d <= depth_max):
+                    ok = False
+            if not ok:
+                continue
+            ax, ay, az = _target_point(tgt, row, col + 1, fx, fy, cx, cy)
+            bx, by, bz = _target_point(tgt, row, col - 1, fx, fy, cx, cy)
+            ux, uy, uz = ax - bx, ay - by, az - bz
+            ax, ay, az = _target_point(tgt, row + 1, col, fx, fy, cx, cy)
+            bx, by, bz = _target_point(tgt, row - 1, col, fx, fy, cx, cy)
+            vx, vy, vz = ax - bx, ay - by, az - bz
+            nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+            norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+            if not norm > 0.0:
+                continue
+            norm = max(norm, 1e-12)
+            nx, ny, nz = nx / norm, ny / norm, nz / norm
+            px, py, pz = _target_point(tgt, row, col, fx, fy, cx, cy)
+            dx, dy, dz = qx - px, qy - py, qz - pz
+            if not np.sqrt(dx * dx + dy * dy + dz * dz) < depth_diff:
+                continue
+            jac[0], jac[1], jac[2] = qy * nz - qz * ny, qz * nx - qx * nz, qx * ny - qy * nx
+            jac[3], jac[4], jac[5] = nx, ny, nz
+            k = 0
+            for i in range(6):
+                for j in range(i, 6):
+                    acc[k] += jac[i] * jac[j]
+                    k += 1
+            acc[21] += 1.0
+        out[r] = acc
+
+
+def point_to_plane_information_reference(source_depth: np.ndarray, target_depth: np.ndarray, intrinsics,
+                                         ref_from_cam: np.ndarray, depth_diff: float, depth_max: float
+                                         ) -> tuple[np.ndarray, int]:
     """Gauss-Newton information ``H = sum_i J_i J_i^T`` of the point-to-plane residuals at the
     solution, and the number of correspondences. (Open3D's ``compute_odometry_information_matrix``
     is the point-to-point one, which a flat wall does not make singular.)
