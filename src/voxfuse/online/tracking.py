@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import VoxfuseError
-from ..poses.odometry import LocalModel, align, count_valid_depth, rgbd_image
+from ..poses.odometry import LocalModel, align, compile_information_kernel, count_valid_depth, rgbd_image
 from ..poses.tracker import InertialGraph, TrackerConfig, constant_velocity, rotation_angle_deg
 from ..types import ImuSamples
 from .sources import Frame, ImuReading
@@ -51,6 +51,7 @@ class OdometryTracking:
         # The TSDF model is allocated before the stream starts where the source says the frames'
         # size and intrinsics (16384 blocks: about 27 ms, which made the first frame of a 15 Hz
         # stream late); the first frame takes it if its camera matches.
+        compile_information_kernel()  # before the stream's clock starts
         index = getattr(source, "index", None)
         self._ready_model = None
         if index is not None and index.n_frames:

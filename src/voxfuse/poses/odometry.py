@@ -30,6 +30,7 @@ import numba as nb
 import numpy as np
 import open3d as o3d
 
+from .. import numba_setup  # noqa: F401  (numba's threading layer)
 from ..camera import project, transform_points, unproject_depth
 from ..errors import VoxfuseError
 
@@ -125,6 +126,13 @@ def point_to_plane_information(source_depth: np.ndarray, target_depth: np.ndarra
     info[np.triu_indices(6)] = total[:21]
     info = info + np.triu(info, 1).T
     return info, int(round(total[21]))
+
+
+def compile_information_kernel() -> None:
+    """Compile (or load from the cache) :func:`point_to_plane_information`'s kernel on a tiny input:
+    4.5 s on an empty cache, 0.2 s from it, which must not land on a stream's first frame."""
+    depth = np.full((4, 4), 1.0)
+    point_to_plane_information(depth, depth, [4.0, 4.0, 2.0, 2.0], np.eye(4), 0.1, 3.0)
 
 
 @nb.njit(inline="always")

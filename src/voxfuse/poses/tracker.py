@@ -58,7 +58,7 @@ from ..errors import VoxfuseError
 from ..sensors.imu import integrate_gyro
 from ..types import Capture, ImuSamples
 from . import imu as imu_lib
-from .odometry import LocalModel, OdometryConfig, align, count_valid_depth, rgbd_image
+from .odometry import LocalModel, OdometryConfig, align, compile_information_kernel, count_valid_depth, rgbd_image
 
 STATUSES = ("tracked", "imu-only", "lost")
 GRAVITY_MAGNITUDE = 9.81
@@ -474,6 +474,7 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
         yield
         timings[part] += time.perf_counter() - t
 
+    compile_information_kernel()  # compilation is not tracking time
     t_start = time.perf_counter()
     poses = [pose0]
     last_tracked = float(times[0])

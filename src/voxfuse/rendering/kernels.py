@@ -11,9 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-# The TBB that pip installs beside numba is too old for it (a NumbaWarning at every first parallel
-# call); OpenMP is present wherever torch is, so prefer it. Chosen lazily, so setting it here is enough.
-nb.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+from .. import numba_setup  # noqa: F401  (numba's threading layer)
 
 _JIT = dict(cache=True, nogil=True)
 
