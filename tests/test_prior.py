@@ -20,7 +20,7 @@ from voxfuse.cli.main import main
 from voxfuse.errors import VoxfuseError
 from voxfuse.fields.voxel_field import GridConfig, VoxelField, make_decoder
 from voxfuse.prior.checkpoint import PRIOR_VERSION, load_prior, read_prior_payload
-from voxfuse.prior.config import PriorConfig, PriorTrainConfig
+from voxfuse.prior.config import OUTPUT_GRID, PriorConfig, PriorTrainConfig
 from voxfuse.prior.data import PriorDataset, training_example
 from voxfuse.prior.loss import prior_loss
 from voxfuse.prior.model import PriorNet, initial_density_bias
@@ -239,6 +239,33 @@ def test_gradients_flow_from_the_rendering_loss_into_the_encoder(tiny_dataset):
     assert not any(p.requires_grad for p in frozen.encoder.parameters())
 
 
+def test_fine_output_splits_the_network_into_coarse_and_per_vertex_parts(tiny_dataset, monkeypatch):
+    """The fine path at the network's own grid, with the trained truncation, is the coarse output
+    (upsampled U-Net + feature-map skip, plus the colour/depth skip and colour term re-lifted);
+    at a finer grid it keeps the cube and the density unit."""
+    import voxfuse.prior.model as model
+
+    ds = PriorDataset(tiny_dataset, "train", min_views=3)
+    net = PriorNet(TINY, seed=3)
+    with torch.no_grad():  # a skip that reads every channel, so that the split is tested
+        net.skip.weight.normal_(0.0, 0.1)
+    ex = training_example(ds.objects[0], np.random.default_rng(0), 2, 2, 128, 0.0, TINY.image_size)
+    lo, voxel = prior_box(ex.views.world_from_cam.double().numpy(), TINY)
+    with torch.no_grad():
+        coarse = net(ex.views, lo, voxel, True)
+        monkeypatch.setattr(model, "FINE_TRUNCATION_VOXELS", TINY.truncation_voxels)
+        monkeypatch.setattr(model, "FINE_CHUNK", 100)  # several chunks
+        n = TINY.grid
+        maps = [r(m) for r, m in zip(net.reduce, net.encoder(ex.views.images))]
+        vol = model.lift_views(maps, ex.views, lo, voxel, (n,) * 3, TINY.truncation_voxels * voxel, True)[None]
+        out = net._fine_output(net.volume(vol) + net.skip(vol), vol, ex.views, lo, voxel, n, True)[0].permute(1, 2, 3, 0)
+        torch.testing.assert_close(out[..., :1], coarse[0], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(out[..., 1:], coarse[1], atol=1e-4, rtol=1e-4)
+        fine = net.grid_field(ex.views, lo, voxel, True, fine=15)
+    assert fine.shape == (15, 15, 15) and math.isclose(fine.density_unit, voxel)
+    np.testing.assert_allclose(fine.hi, lo + voxel * (n - 1), rtol=1e-9)
+
+
 def _mean_loss(net: PriorNet, ds: PriorDataset) -> float:
     """The training loss on fixed examples of every training object (RGB-D, 2 views, 512 rays)."""
     total = []
@@ -396,7 +423,8 @@ def test_train_from_the_prior(tiny_prior, tiny_capture, nerfstudio_dir, tmp_path
     # --iters 0: the run is the prediction itself, and eval takes it like any run.
     assert main(common + ["--out", str(tmp_path / "p0"), "--iters", "0"]) in (0, 3)  # 3: a 3-step prior may be judged collapsed
     scene, cfg, state = load_run(tmp_path / "p0")
-    expected, _ = initial_field_from_prior(tiny_prior, load_capture(nerfstudio_dir), cfg.grid)
+    expected, _ = initial_field_from_prior(tiny_prior, load_capture(nerfstudio_dir), cfg.grid, OUTPUT_GRID)
+    assert scene.field.shape == (OUTPUT_GRID,) * 3  # the prediction alone: the prior's output grid
     assert state["it"] == 0 and state["grown"] == 1 and scene.field.use_decoder
     assert cfg.grid.n_features == TINY_FIELD.n_features and cfg.train.prior == str(tiny_prior.resolve() / "prior.pt")
     assert torch.equal(scene.field.density, expected.density) and torch.equal(scene.field.features, expected.features)

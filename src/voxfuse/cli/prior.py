@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..prior.config import PriorConfig, PriorTrainConfig
+from ..prior.config import OUTPUT_GRID, PriorConfig, PriorTrainConfig
 from . import options
 
 DEFAULTS_P, DEFAULTS_T = PriorConfig(), PriorTrainConfig()
@@ -68,6 +68,9 @@ def add_parser(sub, name: str) -> None:
     e.add_argument("--split", choices=["test", "train", "all"], default="test", help="which objects of the manifest (default test)")
     e.add_argument("--targets", type=options.count(1, 1000), default=8, help="target views scored per object (default %(default)s)")
     e.add_argument("--rgb-only", action="store_true", help="give the prior RGB views without depth")
+    e.add_argument("--output-grid", type=options.count(0, 256), default=OUTPUT_GRID, metavar="N",
+                   help="vertices per side of the predicted cube: the network's grid, with the colour and depth "
+                   "evidence lifted at N (default %(default)s; 0: the network's own grid)")
     e.add_argument("--no-geometry", action="store_true", help="skip the mesh, F-score and IoU")
     e.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     e.add_argument("--json", type=Path, metavar="OUT", help="write the metrics here")
@@ -114,7 +117,7 @@ def run_eval(args) -> int:
         elif sheet is not None and len(args.views) > 1:
             sheet = sheet.with_name(f"{sheet.stem}_{k}v{sheet.suffix}")
         res = evaluate_prior(args.prior, args.dataset, k, args.split, args.targets, args.rgb_only, args.device, sheet,
-                             not args.no_geometry)
+                             not args.no_geometry, fine=args.output_grid or None)
         results[str(k)] = res
         o = res["overall"]
         geo = f", F-score {o['fscore']:.3f}, IoU32 {o['iou_32']:.3f}" if not args.no_geometry and o.get("fscore") is not None else ""

@@ -146,6 +146,30 @@ def aggregate_views(per_view: torch.Tensor, weights: torch.Tensor) -> torch.Tens
     return torch.cat([mean, var, total / per_view.shape[0]], -1)
 
 
+def lift_points(
+    feature_maps: list[torch.Tensor],
+    views: Views,
+    points: torch.Tensor,
+    truncation: float,
+    use_depth: bool = True,
+) -> torch.Tensor:
+    """The lifted evidence ``[P, 2 C + 1]`` at world points ``[P, 3]`` (see the module doc),
+    ``C = sum_s C_s + 3 + 6``: per-view features of every map, the colour and the six
+    depth-evidence channels (zeros when the views have no depth or ``use_depth`` is False).
+    Channel ``c < C`` is the mean of per-view channel ``c``, ``C + c`` its variance, ``2 C`` the
+    fraction of views that see the point. With no feature maps only the colour and depth evidence
+    are lifted (``C = 9``)."""
+    size = views.size
+    uv, z, inside = project_points(points, views)
+    parts = [sample_maps(f, uv, size) for f in feature_maps]
+    parts.append(sample_maps(views.images.permute(0, 3, 1, 2), uv, size))
+    if use_depth and views.depths is not None:
+        parts.append(depth_evidence(views.depths, uv, z, size, truncation))
+    else:
+        parts.append(torch.zeros(*z.shape, DEPTH_CHANNELS, dtype=z.dtype, device=z.device))
+    return aggregate_views(torch.cat(parts, -1), inside)
+
+
 def lift_views(
     feature_maps: list[torch.Tensor],
     views: Views,
@@ -155,19 +179,7 @@ def lift_views(
     truncation: float,
     use_depth: bool = True,
 ) -> torch.Tensor:
-    """The lifted volume ``[2 C + 1, X, Y, Z]`` (see the module doc), ``C = sum_s C_s + 3 + 6``:
-    per-view features of every map, the colour and the six depth-evidence channels (zeros when
-    the views have no depth or ``use_depth`` is False). Channel ``c < C`` is the mean of per-view
-    channel ``c``, ``C + c`` its variance, ``2 C`` the fraction of views that see the vertex."""
-    size = views.size
+    """:func:`lift_points` at every vertex of the grid ``lo + (i, j, k) * voxel_size`` of ``shape``,
+    channels first: ``[2 C + 1, X, Y, Z]``."""
     points = vertex_positions(lo, voxel_size, shape, views.images.device).reshape(-1, 3)
-    uv, z, inside = project_points(points, views)
-    parts = [sample_maps(f, uv, size) for f in feature_maps]
-    parts.append(sample_maps(views.images.permute(0, 3, 1, 2), uv, size))
-    if use_depth and views.depths is not None:
-        parts.append(depth_evidence(views.depths, uv, z, size, truncation))
-    else:
-        parts.append(torch.zeros(*z.shape, DEPTH_CHANNELS, dtype=z.dtype, device=z.device))
-    per_view = torch.cat(parts, -1)
-    fused = aggregate_views(per_view, inside)
-    return fused.t().reshape(-1, *shape)
+    return lift_points(feature_maps, views, points, truncation, use_depth).t().reshape(-1, *shape)

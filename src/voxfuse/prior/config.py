@@ -8,6 +8,14 @@ from dataclasses import dataclass
 from ..fields.voxel_field import GridConfig
 
 
+#: Vertices per side of the predicted cube (the network runs at its own grid, 32; the colour and
+#: depth evidence is lifted at this one, :meth:`voxfuse.prior.model.PriorNet.forward`). On 9 held-out
+#: procedural objects
+#: (3 RGB-D views) F@1 % was 0.291 at 32, 0.403 at 128 with the trained truncation and 0.51 with
+#: :data:`~voxfuse.prior.model.FINE_TRUNCATION_VOXELS`; 160 gave no more (0.509).
+OUTPUT_GRID = 128
+
+
 @dataclass
 class PriorConfig:
     """The network and the grid it predicts.

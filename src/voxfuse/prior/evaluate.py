@@ -33,7 +33,7 @@ from ..runs import Background, FittedScene
 from ..voxels import voxelize
 from .checkpoint import load_prior
 from .data import PriorDataset, resize_views, spread_indices
-from .predict import predict
+from .predict import OUTPUT_GRID, predict
 from .render import GridField, render_grid_field_chunked
 
 IMAGE_KEYS = ("psnr", "ssim", "mse", "rmse", "mae", "mse_255", "rmse_255", "mae_255")
@@ -80,20 +80,24 @@ def _means(rows: list[dict], keys) -> dict:
 
 
 def evaluate_prior(prior, dataset: Path, views: int, split: str = "test", targets: int = 8, rgb_only: bool = False,
-                   device: str = "cpu", sheet: Path | None = None, geometry: bool = True, progress: bool = True) -> dict:
-    """Score the prior with ``views`` input views per held-out object (see the module doc)."""
+                   device: str = "cpu", sheet: Path | None = None, geometry: bool = True, progress: bool = True,
+                   fine: int | None = OUTPUT_GRID, objects: int | None = None) -> dict:
+    """Score the prior with ``views`` input views per held-out object (see the module doc); ``fine``:
+    the output cube's vertices per side (:func:`~voxfuse.prior.predict.predict`); ``objects``: only
+    that many objects, spread evenly over the split."""
     loaded = load_prior(prior, device)
     ds = PriorDataset(dataset, split, min_views=views + 1)
     bg = torch.as_tensor(ds.background, dtype=torch.float32, device=device)
+    chosen_objects = ds.objects if objects is None else [ds.objects[i] for i in spread_indices(len(ds.objects), min(objects, len(ds.objects)))]
     rows, sheet_rows = [], []
-    for obj in tqdm(ds.objects, desc=f"prior eval K={views}", disable=not progress):
+    for obj in tqdm(chosen_objects, desc=f"prior eval K={views}", disable=not progress):
         inputs = spread_indices(obj.n_frames, views)
         rest = np.setdiff1d(np.arange(obj.n_frames), inputs)
         chosen = rest[spread_indices(len(rest), min(targets, len(rest)))]
         frames = obj.load(inputs)
         v = resize_views(frames, loaded.cfg.image_size, use_depth=not rgb_only)
         t0 = time.perf_counter()
-        field = predict(loaded.net, v, use_depth=not rgb_only)
+        field = predict(loaded.net, v, use_depth=not rgb_only, fine=fine)
         if device == "cuda":
             torch.cuda.synchronize()
         seconds = time.perf_counter() - t0

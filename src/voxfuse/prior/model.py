@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..encoders.efficientnet import EfficientNetFeatures
-from ..encoders.lifting import DEPTH_CHANNELS, Views, lift_views
+from ..encoders.lifting import DEPTH_CHANNELS, Views, lift_points, lift_views, vertex_positions
 from ..fields.voxel_field import make_decoder
 from .config import PriorConfig
 from .render import GridField, density_shift
@@ -28,6 +28,13 @@ from .render import GridField, density_shift
 #: Initial weight of the depth skip (raw density per unit of mean tsdf and of free-view fraction): a vertex
 #: behind the surface in every view (tsdf -1) goes from step opacity 0.02 to about 0.9; seen free space empties.
 CARVE_INIT = 8.0
+#: Truncation of the depth evidence at a finer output grid, in its own voxels. Chosen on 9 held-out
+#: procedural objects (3 RGB-D views, 128^3 output), F@1 %: 0.514 at 0.77 voxels, 0.511 at 1.1, 0.506 at
+#: 1.5, 0.483 at 3.1, 0.441 at 6.1 and 0.403 at 12.3 (the trained 3 coarse voxels); the sharper ramp
+#: places the surface where the depth measured it.
+FINE_TRUNCATION_VOXELS = 1.0
+#: Fine vertices lifted at a time (memory: about 80 bytes per vertex and view).
+FINE_CHUNK = 1 << 17
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -108,19 +115,58 @@ class PriorNet(nn.Module):
                 self.skip.weight[0, channel] = sign * CARVE_INIT
         self.decoder = make_decoder(cfg.field, torch.Generator().manual_seed(seed))
 
-    def forward(self, views: Views, lo, voxel_size: float, use_depth: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    def local_channels(self) -> list[int]:
+        """Lifted channels that need no feature map (colour and depth evidence: mean, variance,
+        and the fraction of views), in the order :func:`lift_points` gives them without maps."""
+        n_maps, c_view = self.rgb_channel, self.rgb_channel + 3 + DEPTH_CHANNELS
+        return [*range(n_maps, c_view), *range(c_view + n_maps, 2 * c_view), 2 * c_view]
+
+    def forward(self, views: Views, lo, voxel_size: float, use_depth: bool = True,
+                fine: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw density ``[X, Y, Z, 1]`` and features ``[X, Y, Z, n_features]`` on the cube of
+        ``grid`` vertices per side from ``lo`` (``voxel_size`` apart); with ``fine = m`` on the same
+        cube at ``m`` vertices per side: the U-Net's output and the skip of the feature maps are
+        upsampled trilinearly, while the skip of the colour and depth evidence and the colour term
+        are evaluated from the views at every fine vertex (the same learned weights; the signed
+        distances truncated at :data:`FINE_TRUNCATION_VOXELS` fine voxels), so the measured surface is
+        placed at the fine resolution: ``D_m = up(U(L_n) + W_maps L_n) + W_local L_m``."""
         n = self.cfg.grid
+        trunc = self.cfg.truncation_voxels * voxel_size
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.frozen):
             encoded = self.encoder(views.images)
         maps = [r(m) for r, m in zip(self.reduce, encoded)]
-        vol = lift_views(maps, views, lo, voxel_size, (n, n, n), self.cfg.truncation_voxels * voxel_size, use_depth)[None]
+        vol = lift_views(maps, views, lo, voxel_size, (n, n, n), trunc, use_depth)[None]
         out = self.volume(vol) + self.skip(vol)
-        rgb = vol[:, self.rgb_channel : self.rgb_channel + 3].clamp(0.02, 0.98)
-        out = torch.cat([out[:, :1], out[:, 1:4] + torch.logit(rgb), out[:, 4:]], 1)
+        if fine is not None and fine != n:
+            out = self._fine_output(out, vol, views, lo, voxel_size, fine, use_depth)
+        else:
+            rgb = vol[:, self.rgb_channel : self.rgb_channel + 3].clamp(0.02, 0.98)
+            out = torch.cat([out[:, :1], out[:, 1:4] + torch.logit(rgb), out[:, 4:]], 1)
         grid = out[0].permute(1, 2, 3, 0)
         return grid[..., :1], grid[..., 1:]
 
-    def grid_field(self, views: Views, lo, voxel_size: float, use_depth: bool = True) -> GridField:
-        """The prediction as a differentiable :class:`GridField` (density unit = the prior's voxel)."""
-        density, features = self(views, lo, voxel_size, use_depth)
-        return GridField(density, features, np.asarray(lo, np.float64), voxel_size, voxel_size, self.decoder, self.cfg.field)
+    def _fine_output(self, out: torch.Tensor, vol: torch.Tensor, views: Views, lo, voxel_size: float, fine: int,
+                     use_depth: bool) -> torch.Tensor:
+        """The output ``[1, c_out, m, m, m]`` at ``m = fine`` vertices per side (see :meth:`forward`),
+        the fine evidence lifted :data:`FINE_CHUNK` vertices at a time."""
+        local = self.local_channels()
+        w_local = self.skip.weight[:, local]
+        out = F.interpolate(out - F.conv3d(vol[:, local], w_local), size=(fine,) * 3, mode="trilinear", align_corners=True)
+        flat = out[0].view(out.shape[1], -1)
+        w_local = w_local[:, :, 0, 0, 0]
+        fine_voxel = voxel_size * (self.cfg.grid - 1) / (fine - 1)
+        points = vertex_positions(lo, fine_voxel, (fine,) * 3, vol.device).reshape(-1, 3)
+        for s in range(0, len(points), FINE_CHUNK):
+            evidence = lift_points([], views, points[s : s + FINE_CHUNK], FINE_TRUNCATION_VOXELS * fine_voxel, use_depth)
+            block = flat[:, s : s + FINE_CHUNK]
+            block += w_local @ evidence.t()
+            block[1:4] += torch.logit(evidence[:, :3].clamp(0.02, 0.98)).t()
+        return out
+
+    def grid_field(self, views: Views, lo, voxel_size: float, use_depth: bool = True, fine: int | None = None) -> GridField:
+        """The prediction as a differentiable :class:`GridField` (density unit = the prior's voxel;
+        ``fine``: see :meth:`forward`)."""
+        density, features = self(views, lo, voxel_size, use_depth, fine)
+        m = self.cfg.grid if fine is None else fine
+        grid_voxel = voxel_size * (self.cfg.grid - 1) / (m - 1)
+        return GridField(density, features, np.asarray(lo, np.float64), grid_voxel, voxel_size, self.decoder, self.cfg.field)

@@ -17,7 +17,7 @@ from ..fields.voxel_field import GridConfig, VoxelField
 from ..runs import Background, border_colour
 from ..types import Capture
 from .checkpoint import LoadedPrior, load_prior, resolve_prior_path
-from .config import PriorConfig
+from .config import OUTPUT_GRID, PriorConfig
 from .data import resize_views, spread_indices
 from .model import PriorNet
 from .render import GridField
@@ -55,13 +55,14 @@ def prior_box(world_from_cam: np.ndarray, cfg: PriorConfig) -> tuple[np.ndarray,
     return centre - 0.5 * side, side / (cfg.grid - 1)
 
 
-def predict(net: PriorNet, views: Views, use_depth: bool | None = None) -> GridField:
-    """The prior's prediction for ``views`` (on the network's device), without gradients."""
+def predict(net: PriorNet, views: Views, use_depth: bool | None = None, fine: int | None = OUTPUT_GRID) -> GridField:
+    """The prior's prediction for ``views`` (on the network's device), without gradients; ``fine``:
+    vertices per side of the output cube (:meth:`PriorNet.forward`; None: the network's own grid)."""
     device = next(net.parameters()).device
     lo, voxel = prior_box(views.world_from_cam.double().cpu().numpy(), net.cfg)
     use_depth = views.depths is not None if use_depth is None else use_depth
     with torch.no_grad():
-        return net.grid_field(views.to(device), lo, voxel, use_depth)
+        return net.grid_field(views.to(device), lo, voxel, use_depth, fine)
 
 
 def field_config(grid_config: GridConfig, prior_cfg: PriorConfig) -> GridConfig:
@@ -83,11 +84,13 @@ def input_views_of_capture(capture: Capture, max_views: int = MAX_INPUT_VIEWS) -
     return train[spread_indices(len(train), min(max_views, len(train)))]
 
 
-def initial_field_from_prior(prior_path, capture: Capture, grid_config: GridConfig) -> tuple[VoxelField, Background]:
+def initial_field_from_prior(prior_path, capture: Capture, grid_config: GridConfig,
+                             output_grid: int | None = None) -> tuple[VoxelField, Background]:
     """The prior's prediction from ``capture``'s training views, as the initial field of a per-scene
     fit, and the background to render it over.
 
-    The field's grid is the prior's cube (:func:`prior_box`) with ``grid^3`` vertices; its config is
+    The field's grid is the prior's cube (:func:`prior_box`) with ``grid^3`` vertices (the network's
+    own grid, which a fit's growth schedule refines) or ``output_grid^3`` (:func:`predict`); its config is
     ``grid_config`` with the prior's decoder settings (:func:`field_config`; store ``field.cfg`` as the
     run's grid config so the run reloads the same decoder); ``use_decoder`` is on; its decoder is a copy
     of the prior's. Views with depth are given as RGB-D, others as RGB; masks are never used. The
@@ -101,7 +104,7 @@ def initial_field_from_prior(prior_path, capture: Capture, grid_config: GridConf
     frames = {"images": capture.images[idx], "depths": None if capture.depths is None else capture.depths[idx],
               "intrinsics": capture.intrinsics[idx], "world_from_cam": capture.world_from_cam[idx]}
     views = resize_views(frames, prior.cfg.image_size)
-    pred = predict(prior.net, views)
+    pred = predict(prior.net, views, fine=output_grid)
     field = VoxelField.from_grids(field_config(grid_config, prior.cfg), pred.lo, pred.voxel_size, pred.density,
                                   pred.features, prior.net.decoder, pred.density_unit)
     if capture.background is not None:

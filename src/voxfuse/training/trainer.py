@@ -139,10 +139,14 @@ def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = N
 
 def prior_start(capture: Capture, cfg: RunConfig) -> VoxelField:
     """The prior's prediction from the capture's training views (``cfg.train.prior``), as a start;
-    ``cfg.grid`` takes the prior's decoder settings so that the run reloads the same decoder."""
+    ``cfg.grid`` takes the prior's decoder settings so that the run reloads the same decoder. A fit
+    starts from the network's own grid (its growth schedule refines it); ``iters 0``, the prediction
+    alone, is on the prior's output grid (as ``voxfuse prior eval`` scores it)."""
+    from ..prior.config import OUTPUT_GRID
     from ..prior.predict import initial_field_from_prior  # torch encoder: only imported with --prior
 
-    field, _ = initial_field_from_prior(cfg.train.prior, capture, cfg.grid)  # its background: as initial_state's
+    output_grid = OUTPUT_GRID if cfg.train.iters == 0 else None
+    field, _ = initial_field_from_prior(cfg.train.prior, capture, cfg.grid, output_grid)  # its background: as initial_state's
     cfg.grid = field.cfg
     return field
 
