@@ -126,7 +126,7 @@ def evaluate_prior(prior, dataset: Path, views: int, split: str = "test", target
     result = {
         "prior": loaded.path, "prior_meta": loaded.meta, "dataset": str(Path(dataset).resolve()), "split": split,
         "views": views, "inputs": "RGB" if rgb_only else "RGB-D (where the capture has depth)", "targets_per_object": targets,
-        "output_grid": fine or loaded.cfg.grid,
+        "output_grid": int(field.shape[0]) if rows else None,
         "pixel_scale": "0-1; *_255 keys on 0-255", "fscore_threshold": "1% of the ground-truth bounding-box diagonal",
         "overall": overall, "per_category": per_category, "objects": rows,
     }
