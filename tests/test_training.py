@@ -122,6 +122,59 @@ def test_train_frames_share_one_camera_and_consecutive_targets_without_copies(ti
     check(data, zoomed, run)
 
 
+def test_pooled_frames_are_the_area_average_seen_by_a_coarser_camera(tiny_capture):
+    """Pooling 4x4 blocks: colour the block mean, directions those of the camera with K / 4 (a pinhole's
+    ray through the block centre), depth the mean or invalid at a depth edge, mask the majority."""
+    from voxfuse.camera import camera_dirs
+
+    capture = dataclasses.replace(tiny_capture, masks=tiny_capture.depths > 0)
+    rows = np.arange(2, 6)
+    data = trainer.TrainFrames.from_capture(capture, rows)
+    k = 4
+    coarse = data.pooled(k)
+    assert data.pooled(1) is data and data.pooled(k) is coarse  # cached
+    h, w = capture.height // k, capture.width // k
+    assert coarse.image_size == (h, w) and coarse.rgb.shape == (len(rows), h * w, 3)
+    blocks = lambda a: a[rows].reshape(len(rows), h, k, w, k, *a.shape[3:])  # noqa: E731
+    np.testing.assert_allclose(coarse.rgb.numpy().reshape(len(rows), h, w, 3), blocks(capture.images).mean(axis=(2, 4)), atol=1e-6)
+    intr = capture.intrinsics[rows[0]].copy()
+    intr[:4] /= k
+    want = camera_dirs(intr, h, w).reshape(-1, 3)
+    for r in range(len(rows)):
+        np.testing.assert_allclose(coarse.dirs_cam[r].numpy(), want, atol=1e-6)
+    d = blocks(capture.depths)
+    lo, hi = d.min(axis=(2, 4)), d.max(axis=(2, 4))
+    flat = (lo > 0) & (hi <= 1.05 * lo)
+    assert flat.any() and (~flat).any()
+    np.testing.assert_allclose(coarse.depth.numpy().reshape(len(rows), h, w), np.where(flat, d.mean(axis=(2, 4)), 0), rtol=1e-5)
+    np.testing.assert_array_equal(coarse.mask.numpy().reshape(len(rows), h, w), blocks(capture.masks).mean(axis=(2, 4)) >= 0.5)
+
+
+def test_coarse_images_first_schedule(tiny_capture):
+    """2^(growths left), halved to keep the short side; off by default and on rows without image size."""
+    cfg = tiny_config(10)
+    data = dataclasses.replace(trainer.TrainFrames.from_capture(tiny_capture, [0]), image_size=(400, 400))
+    state = trainer.initial_state(tiny_capture, cfg)
+    assert trainer.pool_factor(state, cfg, data) == 1
+    cfg.train = dataclasses.replace(cfg.train, pool_min_side=100)
+    factors = []
+    for grown in range(len(cfg.train.grow_at) + 1):
+        state.grown = grown
+        factors.append(trainer.pool_factor(state, cfg, data))
+    assert factors == [4, 4, 4, 2, 1]
+    assert trainer.pool_factor(state, cfg, dataclasses.replace(data, image_size=None)) == 1
+
+
+def test_fit_with_coarse_images_first(tmp_path, tiny_capture):
+    cfg = tiny_config(300)
+    cfg.train = dataclasses.replace(cfg.train, pool_min_side=8)  # 32x32 views: 4x, then 2x, then full
+    summary = trainer.fit(tiny_capture, cfg, tmp_path / "run", show_progress=False)
+    assert summary["iterations"] == 300 and summary["growths"] == len(cfg.train.grow_at)
+    scene, _, _ = load_run(tmp_path / "run")
+    metrics, _ = evaluate_scene(scene, tiny_capture, "test")
+    assert metrics["psnr"] > 20.0  # the plain fit's bar (test_smoke_fit_beats_a_psnr_bar)
+
+
 def test_growth_tightens_the_box_and_keeps_values(tiny_capture):
     cfg = tiny_config(100)
     state = trainer.initial_state(tiny_capture, cfg)

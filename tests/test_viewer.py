@@ -447,3 +447,18 @@ def test_browser_draws_the_scene_and_follows_the_camera(chromium, scene):
                 n = len(viewer.frame_log())
                 viewer.set_mode(mode)
                 _wait_for(lambda: any(f.full and f.mode == mode for f in viewer.frame_log()[n:]), what=f"a {mode} frame")
+
+
+@pytest.mark.parametrize("command, given, expected", [
+    ("view", None, "PASSIVE"),  # the viewer's threads sleep when idle, leaving the cores to the server and browser
+    ("view", "ACTIVE", "ACTIVE"),  # a user's own choice stands
+    ("train", None, None),  # fitting keeps OpenMP's default (16 % faster, docs/benchmarks.md)
+])
+def test_openmp_wait_policy_is_chosen_before_torch_loads(command, given, expected):
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given:
+        env["OMP_WAIT_POLICY"] = given
+    probe = (f"import sys; sys.argv[1:] = [{command!r}]; import voxfuse.cli, os; "
+             "assert 'torch' not in sys.modules; print(os.environ.get('OMP_WAIT_POLICY'))")
+    out = subprocess.run([sys.executable, "-c", probe], env=env, cwd=REPO, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == str(expected)

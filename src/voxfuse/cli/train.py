@@ -72,6 +72,10 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--tv-features", type=options.smoothing_rate(), metavar="RATE",
                    help="the same for the feature grid (default %g, chosen on validation splits; 0 = off)"
                    % RunConfig().train.tv_features)
+    p.add_argument("--coarse-images", type=options.count(0), metavar="SIDE",
+                   help="coarse images first, for full-resolution fits: before the grid's last growth, train on the "
+                   "images pooled (area average) by 2^(growths left), no smaller than SIDE pixels on the short side "
+                   "(default 0 = off)")
     p.add_argument("--depth-seed", type=options.fraction(below_one=True), metavar="ALPHA",
                    help="start the density at step opacity ALPHA around the measured depth (0 = off, the default)")
     p.add_argument("--batch-rays", type=options.batch_rays(), help="rays per iteration")
@@ -119,6 +123,8 @@ def resolve_config(args) -> RunConfig:
         train["batch_rays"] = args.batch_rays
     if args.depth_seed is not None:
         train["depth_seed_alpha"] = args.depth_seed
+    if args.coarse_images is not None:
+        train["pool_min_side"] = args.coarse_images
     if args.background is not None:
         train["background"] = args.background
     if args.masks is not None:
@@ -193,6 +199,7 @@ RUN_SHAPE = [
     ("--tv-density", lambda a: a.tv_density is not None, lambda c: c.train.tv_density),
     ("--tv-features", lambda a: a.tv_features is not None, lambda c: c.train.tv_features),
     ("--depth-seed", lambda a: a.depth_seed is not None, lambda c: c.train.depth_seed_alpha),
+    ("--coarse-images", lambda a: a.coarse_images is not None, lambda c: c.train.pool_min_side),
     ("--background", lambda a: a.background, lambda c: c.train.background),
     ("--masks", lambda a: a.masks, lambda c: c.train.masks),
     ("--refine-poses", lambda a: a.refine_poses, lambda c: c.train.refine_poses),

@@ -40,6 +40,10 @@ class TrainConfig:
     tv_density: float = 0.0
     tv_features: float = 1e-3
     grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows
+    # Coarse images first (training/frames.py, TrainFrames.pooled): before the last growth the rays
+    # come from the training images pooled by 2^(growths left), halved until the pooled image keeps
+    # pool_min_side pixels on its short side (400x400 with 100: 4, 4, 4, 2, then 1); 0 = off.
+    pool_min_side: int = 0
     # A phase (the coarse one, and each grid between two growths) also needs this many iterations
     # (capped at its share of an iteration budget), so slow first iterations cannot skip it.
     min_phase_iters: int = 100

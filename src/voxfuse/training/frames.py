@@ -11,7 +11,7 @@ reach them when the poses require it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -40,7 +40,8 @@ class TrainFrames:
     frame_ids: capture frame index of each row ``[F]``; dirs_cam: ``[F, H*W, 3]`` unit directions
     in the camera (one frame's, viewed F times, when all frames share one camera); rgb ``[F, H*W,
     3]``; depth ``[F, H*W]`` z-depth (0 = invalid) or None; mask ``[F, H*W]`` bool or None;
-    world_from_cam: the given poses ``[F, 4, 4]`` (float64 numpy).
+    world_from_cam: the given poses ``[F, 4, 4]`` (float64 numpy); image_size: ``(H, W)`` when the
+    rows are whole images (what :meth:`pooled` needs), else None.
     """
 
     frame_ids: np.ndarray
@@ -49,6 +50,8 @@ class TrainFrames:
     depth: torch.Tensor | None
     mask: torch.Tensor | None
     world_from_cam: np.ndarray
+    image_size: tuple[int, int] | None = None
+    _pooled: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def from_capture(cls, capture: Capture, indices, use_masks: bool = True) -> "TrainFrames":
@@ -71,7 +74,7 @@ class TrainFrames:
         if use_masks and capture.masks is not None:
             mask = torch.from_numpy(np.ascontiguousarray(capture.masks[pick].reshape(len(idx), -1)))
         return cls(idx, dirs_cam, _tensor(capture.images[pick].reshape(len(idx), -1, 3)), depth, mask,
-                   np.asarray(capture.world_from_cam[idx], np.float64))
+                   np.asarray(capture.world_from_cam[idx], np.float64), (h, w))
 
     @property
     def n_frames(self) -> int:
@@ -99,3 +102,41 @@ class TrainFrames:
         """(rgb ``[n, 3]``, depth ``[n]`` or None, mask ``[n]`` or None) of the chosen pixels."""
         pick = lambda a: None if a is None else a[rows, pixels]  # noqa: E731
         return self.rgb[rows, pixels], pick(self.depth), pick(self.mask)
+
+    def pooled(self, factor: int) -> "TrainFrames":
+        """These frames with every ``factor x factor`` block of pixels pooled into one (cached;
+        ``factor`` 1: the frames themselves). Colour: the block's mean (the area average a coarser
+        sensor would record). Direction: the block's mean of ``d / d_z`` (the image-plane point
+        ``(x, y, 1)``, linear in the pixel for a pinhole, so this is exactly the ray through the
+        block's centre), normalised. Depth: the mean where every pixel of the block is valid and
+        ``max <= 1.05 min`` (no depth edge inside), else 0 (invalid). Mask: the block's majority.
+        Rows and columns past a multiple of ``factor`` are left out."""
+        if factor == 1:
+            return self
+        if self.image_size is None:
+            raise ValueError("pooling needs whole images (TrainFrames.image_size)")
+        if factor not in self._pooled:
+            self._pooled[factor] = self._pool(factor)
+        return self._pooled[factor]
+
+    def _pool(self, k: int) -> "TrainFrames":
+        h, w = self.image_size
+        hk, wk = h // k, w // k
+
+        def blocks(a: torch.Tensor) -> torch.Tensor:  # [F, H*W, ...] -> [F, hk*wk, k*k, ...]
+            a = a.reshape(a.shape[0], h, w, *a.shape[2:])[:, : hk * k, : wk * k]
+            a = a.reshape(a.shape[0], hk, k, wk, k, *a.shape[3:]).transpose(2, 3)
+            return a.reshape(a.shape[0], hk * wk, k * k, *a.shape[5:])
+
+        one = self.dirs_cam[:1] if self.dirs_cam.stride(0) == 0 else self.dirs_cam  # one camera: pool it once
+        plane = blocks(one / one[..., 2:3]).mean(dim=2)
+        dirs = plane / plane.norm(dim=-1, keepdim=True)
+        dirs = dirs.expand(self.n_frames, -1, -1) if one.shape[0] != self.n_frames else dirs.contiguous()
+        depth = None
+        if self.depth is not None:
+            d = blocks(self.depth)
+            lo, hi = d.min(dim=2).values, d.max(dim=2).values
+            depth = torch.where((lo > 0) & (hi <= 1.05 * lo), d.mean(dim=2), torch.zeros_like(lo))
+        mask = None if self.mask is None else blocks(self.mask).float().mean(dim=2) >= 0.5
+        rgb = blocks(self.rgb).mean(dim=2)
+        return TrainFrames(self.frame_ids, dirs, rgb, depth, mask, self.world_from_cam, (hk, wk))

@@ -352,15 +352,27 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     return float(loss.detach()), float(mse.detach())
 
 
+def pool_factor(state: TrainState, cfg: RunConfig, data: TrainFrames) -> int:
+    """How many pixels per side the images are pooled by at this step (``TrainConfig.pool_min_side``):
+    ``2^(growths left)``, halved while the pooled image's short side would be below the minimum."""
+    side, left = cfg.train.pool_min_side, len(cfg.train.grow_at) - state.grown
+    if not side or data.image_size is None or left <= 0:
+        return 1
+    k = 2**left
+    while k > 1 and min(data.image_size) // k < side:
+        k //= 2
+    return k
+
+
 def fit_step(state: TrainState, data: TrainFrames, cfg: RunConfig, progress: float) -> tuple[float, float]:
     """One incremental step at budget fraction ``progress``: growth when due, occupancy refresh,
-    one update. Returns (loss, photometric MSE)."""
+    one update (on the pooled images of :func:`pool_factor`). Returns (loss, photometric MSE)."""
     t = cfg.train
     while growth_due(state, cfg, progress):
         grow(state, cfg)
     if state.grown and state.it % t.occupancy_every == 0:
         state.scene.occupancy = state.scene.field.occupancy(t.occupancy_alpha)
-    out = train_step(state, data, cfg, t.lr_final_ratio**progress)
+    out = train_step(state, data.pooled(pool_factor(state, cfg, data)), cfg, t.lr_final_ratio**progress)
     state.it += 1
     return out
 
