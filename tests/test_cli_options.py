@@ -35,6 +35,7 @@ RANGES = {
     ("train", "--tv-density"): "0 <= x < 0.166667",
     ("train", "--tv-features"): "0 <= x < 0.166667",
     ("train", "--depth-seed"): "0 <= x < 1",
+    ("train", "--coarse-images"): ">= 0",  # 0 = off
     ("train", "--batch-rays"): "from 1 to 65536",
     ("train", "--robust-trim"): "0 <= x < 1",
     ("train", "--port"): "from 0 to 65535",
@@ -105,6 +106,7 @@ RANGES = {
     ("prior train", "--checkpoint-every"): ">= 0",
     ("prior eval", "--views"): "from 1 to 64",
     ("prior eval", "--targets"): "from 1 to 1000",
+    ("prior eval", "--output-grid"): "from 0 to 256",  # 0: the network's own grid
     ("stream", "--downscale"): ">= 1",
     ("stream", "--rate"): "> 0 or max",
     ("stream", "--fps"): "0 < x <= 1000",
