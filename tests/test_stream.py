@@ -6,6 +6,7 @@ from __future__ import annotations
 import _thread
 import json
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -387,6 +388,38 @@ def test_frames_whose_tracking_takes_longer_than_a_frame_interval_are_late(tmp_p
     assert s["tracking_latency_p95_s"] == pytest.approx(0.1)
     assert s["late_frames"][0]["late_by_s"] == pytest.approx(0.1 - 1 / 30, abs=1e-4)
 
+
+
+class BusyPoses(GivenPoses):
+    """Ground-truth poses that take 40 ms of wall time per frame; records when each was tracked."""
+
+    def __init__(self):
+        self.spans = []
+
+    def track(self, frame):
+        t0 = time.perf_counter()
+        time.sleep(0.04)
+        self.spans.append((t0, time.perf_counter()))
+        return TrackedPose(frame.world_from_cam, "given")
+
+
+@pytest.mark.parametrize("yield_to_tracking", [True, False])
+def test_mapping_starts_no_step_while_a_frame_is_tracked(tmp_path, nerfstudio_dir, monkeypatch, yield_to_tracking):
+    """With ``yield_to_tracking`` mapping waits at its step boundaries while tracking works: at most the
+    one step that raced the frame's start begins inside a frame's tracking; without it, many do."""
+    from voxfuse.online import mapper as mapper_module
+
+    starts, step = [], mapper_module.fit_step
+    monkeypatch.setattr(mapper_module, "fit_step", lambda *a, **k: (starts.append(time.perf_counter()), step(*a, **k))[1])
+    poses = BusyPoses()
+    run_stream(CaptureReplay(nerfstudio_dir, rate=None), preset("tiny"), tmp_path / "run", poses,
+               scfg=StreamConfig(finish_seconds=0.0, yield_to_tracking=yield_to_tracking), quiet=True)
+    inside = [sum(a + 1e-3 < t < b for t in starts) for a, b in poses.spans]
+    assert len(poses.spans) == 24 and len(starts) > 0
+    if yield_to_tracking:
+        assert max(inside) <= 1, inside
+    else:
+        assert sum(inside) > len(inside), inside  # the check above is not vacuous
 
 
 def test_mapping_runs_nicer_than_tracking_while_frames_arrive():

@@ -366,12 +366,18 @@ class Mapper:
     def stream_progress(self) -> float:
         return min(self.state.it / self.mcfg.schedule_iters, self.mcfg.stream_progress_cap)
 
-    def round(self, progress: float, rows: np.ndarray | None = None) -> list[tuple[float, float]]:
+    def round(self, progress: float, rows: np.ndarray | None = None, before_step=None) -> list[tuple[float, float]]:
         """One mapping round at schedule fraction ``progress`` over the keyframe ``rows`` (by
-        default the window plus a replay, :func:`round_rows`); returns (loss, mse) per step."""
+        default the window plus a replay, :func:`round_rows`); returns (loss, mse) per step.
+        ``before_step()``, when given, is called before every step (e.g. to wait for tracking)."""
         if rows is None:
             rows = round_rows(self.store.n, self.mcfg.window, self.mcfg.replay, self.rng)
         data = self.store.frames(rows)
         if not self.use_masks:
             data.mask = None
-        return [fit_step(self.state, data, self.cfg, progress) for _ in range(self.mcfg.steps_per_round)]
+        steps = []
+        for _ in range(self.mcfg.steps_per_round):
+            if before_step is not None:
+                before_step()
+            steps.append(fit_step(self.state, data, self.cfg, progress))
+        return steps

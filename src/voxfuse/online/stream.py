@@ -91,6 +91,9 @@ class StreamConfig:
     # priorities), so that on a busy CPU tracking keeps up and mapping takes what is left; the
     # final refinement gets the priority back where the system allows it; 0 = same priority.
     mapping_nice: int = 0
+    # While a frame is being tracked, mapping starts no new step (it waits at its next step
+    # boundary), so that tracking's parallel regions find both cores free.
+    yield_to_tracking: bool = True
 
 
 @dataclass
@@ -125,7 +128,15 @@ class _Shared:
     stop: threading.Event = field(default_factory=threading.Event)
     go: threading.Event = field(default_factory=threading.Event)  # mapping is ready: start pulling frames
     tracking_done: threading.Event = field(default_factory=threading.Event)
+    tracking_idle: threading.Event = field(default_factory=lambda: _event(True))  # clear while a frame is tracked
     last_frame_tracked_at: float | None = None
+
+
+def _event(is_set: bool) -> threading.Event:
+    event = threading.Event()
+    if is_set:
+        event.set()
+    return event
 
 
 def _sensor_loop(source, out: queue.Queue, shared: _Shared) -> None:
@@ -200,7 +211,11 @@ class _Tracking:
 
     def _frame(self, frame: Frame) -> None:
         sh = self.shared
-        result = self.tracker.track(frame)
+        sh.tracking_idle.clear()
+        try:
+            result = self.tracker.track(frame)
+        finally:
+            sh.tracking_idle.set()
         done = self.clock.now()
         latency = done - frame.arrival
         rec = FrameLog(frame.index, frame.name, frame.timestamp, latency, result.status, held_out=frame.held_out,
@@ -442,6 +457,10 @@ class _MappingLoop:
         self.log.status(f"stream {phase} {now - self.t0:6.1f} s: {len(frames)} frames ({late} late), {self.mapper.store.n} "
                         f"keyframes, {self.mapper.iterations} mapping iterations, train PSNR {psnr} dB")
 
+    def _yield(self) -> None:
+        """Wait (at most 0.5 s) while tracking works on a frame (``StreamConfig.yield_to_tracking``)."""
+        self.shared.tracking_idle.wait(timeout=0.5)
+
     def run_stream(self) -> None:
         m = self.mapper
         going = True
@@ -451,7 +470,7 @@ class _MappingLoop:
                 return
             if m.state is None:
                 continue
-            self._record(m.round(m.stream_progress()))
+            self._record(m.round(m.stream_progress(), before_step=self._yield if self.scfg.yield_to_tracking else None))
             self._status("live")
         self.iterations_in_stream = m.iterations
 
