@@ -51,7 +51,7 @@ class TrainFrames:
     mask: torch.Tensor | None
     world_from_cam: np.ndarray
     image_size: tuple[int, int] | None = None
-    _pooled: dict = field(default_factory=dict, repr=False, compare=False)
+    _pooled: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # factor -> TrainFrames
 
     @classmethod
     def from_capture(cls, capture: Capture, indices, use_masks: bool = True) -> "TrainFrames":
