@@ -81,16 +81,14 @@ def _means(rows: list[dict], keys) -> dict:
 
 def evaluate_prior(prior, dataset: Path, views: int, split: str = "test", targets: int = 8, rgb_only: bool = False,
                    device: str = "cpu", sheet: Path | None = None, geometry: bool = True, progress: bool = True,
-                   fine: int | None = OUTPUT_GRID, objects: int | None = None) -> dict:
+                   fine: int | None = OUTPUT_GRID) -> dict:
     """Score the prior with ``views`` input views per held-out object (see the module doc); ``fine``:
-    the output cube's vertices per side (:func:`~voxfuse.prior.predict.predict`); ``objects``: only
-    that many objects, spread evenly over the split."""
+    the output cube's vertices per side (:func:`~voxfuse.prior.predict.predict`)."""
     loaded = load_prior(prior, device)
     ds = PriorDataset(dataset, split, min_views=views + 1)
     bg = torch.as_tensor(ds.background, dtype=torch.float32, device=device)
-    chosen_objects = ds.objects if objects is None else [ds.objects[i] for i in spread_indices(len(ds.objects), min(objects, len(ds.objects)))]
     rows, sheet_rows = [], []
-    for obj in tqdm(chosen_objects, desc=f"prior eval K={views}", disable=not progress):
+    for obj in tqdm(ds.objects, desc=f"prior eval K={views}", disable=not progress):
         inputs = spread_indices(obj.n_frames, views)
         rest = np.setdiff1d(np.arange(obj.n_frames), inputs)
         chosen = rest[spread_indices(len(rest), min(targets, len(rest)))]

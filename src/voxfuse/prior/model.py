@@ -154,7 +154,7 @@ class PriorNet(nn.Module):
         out = F.interpolate(out - F.conv3d(vol[:, local], w_local), size=(fine,) * 3, mode="trilinear", align_corners=True)
         flat = out[0].view(out.shape[1], -1)
         w_local = w_local[:, :, 0, 0, 0]
-        fine_voxel = voxel_size * (self.cfg.grid - 1) / (fine - 1)
+        fine_voxel = self.output_voxel(voxel_size, fine)
         points = vertex_positions(lo, fine_voxel, (fine,) * 3, vol.device).reshape(-1, 3)
         for s in range(0, len(points), FINE_CHUNK):
             evidence = lift_points([], views, points[s : s + FINE_CHUNK], FINE_TRUNCATION_VOXELS * fine_voxel, use_depth)
@@ -163,10 +163,13 @@ class PriorNet(nn.Module):
             block[1:4] += torch.logit(evidence[:, :3].clamp(0.02, 0.98)).t()
         return out
 
+    def output_voxel(self, voxel_size: float, m: int) -> float:
+        """Voxel of the same cube at ``m`` vertices per side: ``voxel_size (grid - 1) / (m - 1)``."""
+        return voxel_size * (self.cfg.grid - 1) / (m - 1)
+
     def grid_field(self, views: Views, lo, voxel_size: float, use_depth: bool = True, fine: int | None = None) -> GridField:
         """The prediction as a differentiable :class:`GridField` (density unit = the prior's voxel;
         ``fine``: see :meth:`forward`)."""
         density, features = self(views, lo, voxel_size, use_depth, fine)
-        m = self.cfg.grid if fine is None else fine
-        grid_voxel = voxel_size * (self.cfg.grid - 1) / (m - 1)
+        grid_voxel = voxel_size if fine is None else self.output_voxel(voxel_size, fine)
         return GridField(density, features, np.asarray(lo, np.float64), grid_voxel, voxel_size, self.decoder, self.cfg.field)
