@@ -19,12 +19,14 @@ import pytest
 from reliability_log import record
 from voxfuse.cli.main import build_parser, main
 from voxfuse.cli.options import Box, Number, walk
+from voxfuse.training.config import RunConfig
 
 #: (command, option) -> allowed values, as ``--help`` and the error message state them.
 RANGES = {
     ("train", "--downscale"): ">= 1",
     ("train", "--val-every"): ">= 0",  # 0 = no validation split
     ("train", "--max-seconds"): "> 0",
+    ("train", "--max-epochs"): ">= 0",
     ("train", "--iters"): ">= 0",  # 0 only with --prior (refused without it: an empty field)
     ("train", "--seed"): "from 0 to 4294967295",
     ("train", "--checkpoint-every"): ">= 0",
@@ -260,6 +262,7 @@ def test_resume_refuses_another_capture_or_grid(tmp_path, nerfstudio_dir, capsys
     base = ["train", str(nerfstudio_dir), "--out", str(run), "--quiet"]
     assert main(base + ["--iters", "5", "--preset", "tiny", "--batch-rays", "256"]) in (0, 3)  # 3: 5 iterations fit nothing
     capsys.readouterr()
+    assert json.loads((run / "config.json").read_text())["train"]["max_epochs"] == 0  # --iters alone: exactly that many
     other = shutil.copytree(nerfstudio_dir, tmp_path / "other")
     cases = [
         (["train", str(other), "--out", str(run), "--resume"], f"CAPTURE {other.resolve()} contradicts the run in {run}, "
@@ -288,6 +291,7 @@ def test_max_seconds_stops_within_the_budget(tmp_path, nerfstudio_dir):
     assert main(["train", str(nerfstudio_dir), "--out", str(run), "--preset", "tiny", "--batch-rays", "256",
                  "--max-seconds", str(BUDGET_S), "--quiet"]) in (0, 3)  # 3: so short a fit may collapse
     s = json.loads((run / "train_summary.json").read_text())
+    assert json.loads((run / "config.json").read_text())["train"]["max_epochs"] == RunConfig().train.max_epochs
     # The budget is checked before every iteration, so the loop ends within one iteration after it;
     # allowed: three mean iterations (the last one may be slower, e.g. a grid growth).
     iteration = s["loop_seconds"] / s["iterations"]

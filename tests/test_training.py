@@ -175,6 +175,30 @@ def test_fit_with_coarse_images_first(tmp_path, tiny_capture):
     assert metrics["psnr"] > 20.0  # the plain fit's bar (test_smoke_fit_beats_a_psnr_bar)
 
 
+def test_epoch_cap_bounds_the_iterations_of_a_time_budget():
+    cfg = tiny_config(10**9)
+    cfg.train = dataclasses.replace(cfg.train, max_seconds=600.0, max_epochs=24.0, batch_rays=4096)
+    capped = trainer.epoch_capped(cfg, 1_000_000)  # lego 100x100: 100 views of 10^4 rays
+    assert capped.train.iters == 5860 and cfg.train.iters == 10**9  # ceil(24 * 10^6 / 4096); the user's cfg kept
+    assert trainer.epoch_capped(cfg, 1000).train.iters == 500  # at least min_phase_iters (100) per phase (5)
+    cfg.train.iters = 3000
+    assert trainer.epoch_capped(cfg, 1_000_000) is cfg  # an iteration budget below the cap stands
+    cfg.train = dataclasses.replace(cfg.train, iters=10**9, max_epochs=0.0)
+    assert trainer.epoch_capped(cfg, 1_000_000) is cfg  # 0 = no cap
+
+
+def test_a_long_time_budget_ends_at_the_epoch_cap(tmp_path, tiny_capture):
+    cfg = tiny_config(10**9)
+    cfg.train = dataclasses.replace(cfg.train, max_seconds=1e6, max_epochs=2.0, min_phase_iters=10)
+    summary = trainer.fit(tiny_capture, cfg, tmp_path / "run", show_progress=False)
+    rays = 21 * 32 * 32  # the training views
+    assert summary["iterations"] == summary["epoch_cap_iterations"] == 50  # 2 epochs are 21 iterations: the floor
+    assert summary["growths"] == len(cfg.train.grow_at)  # the schedule ran over the capped budget
+    assert summary["epochs"] == round(50 * cfg.train.batch_rays / rays, 2)
+    assert any("stopped after 2 epochs" in note for note in summary["warnings"]), summary["warnings"]
+    assert load_checkpoint(tmp_path / "run")["config"]["train"]["iters"] == 10**9  # the run keeps what the user asked
+
+
 def test_growth_tightens_the_box_and_keeps_values(tiny_capture):
     cfg = tiny_config(100)
     state = trainer.initial_state(tiny_capture, cfg)

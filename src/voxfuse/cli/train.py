@@ -42,6 +42,10 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--iters", type=options.count(0), metavar="N",
                    help="stop after N iterations (default %d; 0 only with --prior: the prior's prediction is the run)"
                    % RunConfig().train.iters)
+    p.add_argument("--max-epochs", type=options.nonnegative(), metavar="E",
+                   help="stop after E passes over the training rays, even with time left (default %g, chosen on "
+                   "validation views: past it a small capture only overfits; off when --iters is given; 0 = no cap)"
+                   % RunConfig().train.max_epochs)
     p.add_argument("--seed", type=options.seed(), metavar="K",
                    help="random seed (default 0; runs bounded by --iters repeat exactly)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
@@ -113,6 +117,7 @@ def resolve_config(args) -> RunConfig:
         train["max_seconds"] = args.max_seconds
         if args.iters is None:
             train["iters"] = 10**9  # the time budget decides
+    train.update(_epoch_cap(args))
     if args.depth_weight is not None:
         train["depth_weight"] = args.depth_weight
     if args.tv_density is not None:
@@ -166,6 +171,13 @@ def resolve_config(args) -> RunConfig:
     return cfg
 
 
+def _epoch_cap(args) -> dict:
+    """``--max-epochs`` as given; an explicit ``--iters`` alone runs exactly that many iterations."""
+    if args.max_epochs is not None:
+        return {"max_epochs": args.max_epochs}
+    return {"max_epochs": 0.0} if args.iters is not None else {}
+
+
 def _capture_key(path: str) -> Path:
     """A capture folder and its transforms.json are the same capture."""
     p = Path(path).resolve()
@@ -211,7 +223,7 @@ RUN_SHAPE = [
 
 def check_resume(args, run_cfg: RunConfig) -> None:
     """Refuse ``--resume`` with an option that contradicts the run's config.json, naming both values
-    (only the budget, ``--iters``, ``--max-seconds`` and ``--checkpoint-every``, may change)."""
+    (only the budget, ``--iters``, ``--max-seconds``, ``--max-epochs`` and ``--checkpoint-every``, may change)."""
     asked = resolve_config(args)
     for option, given, value in RUN_SHAPE:
         if given(args) and value(asked) != value(run_cfg):
@@ -240,6 +252,7 @@ def run(args) -> int:
             budget["max_seconds"] = args.max_seconds
         if args.checkpoint_every is not None:
             budget["checkpoint_every_s"] = args.checkpoint_every
+        budget.update(_epoch_cap(args))
         cfg.train = dataclasses.replace(cfg.train, **budget)
         resume_from["config"] = cfg.to_dict()
     else:

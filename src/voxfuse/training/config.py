@@ -16,6 +16,10 @@ class TrainConfig:
 
     iters: int = 20000
     max_seconds: float | None = None
+    # An iteration cap of max_epochs passes over the training rays (training/trainer.py,
+    # epoch_capped), whatever the time budget: past it a small capture only overfits (chosen on
+    # lego's validation views, docs/validation.md). 0 = no cap; `train --iters N` alone turns it off.
+    max_epochs: float = 24.0
     batch_rays: int = 4096
     lr_density: float = 0.3
     lr_features: float = 0.1

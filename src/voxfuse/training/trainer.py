@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -196,6 +197,22 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
         appearance = FrameAppearance(len(capture.splits["train"]), cfg.train.lr_appearance, saved.get("appearance"))
     return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
                       poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []), capture)
+
+
+def epoch_capped(cfg: RunConfig, n_rays: int) -> RunConfig:
+    """``cfg`` with ``iters`` lowered to ``max_epochs`` passes over the capture's ``n_rays`` training
+    rays, ``ceil(max_epochs n_rays / batch_rays)`` iterations but at least ``min_phase_iters`` per
+    phase; ``cfg`` itself when the cap is off or no lower. The schedules then run over the capped
+    budget, so a time budget longer than the cap ends where the cap does."""
+    t = cfg.train
+    if t.max_epochs <= 0:
+        return cfg
+    cap = max(math.ceil(t.max_epochs * n_rays / t.batch_rays), t.min_phase_iters * (len(t.grow_at) + 1))
+    if cap >= t.iters:
+        return cfg
+    capped = RunConfig.from_dict(cfg.to_dict())
+    capped.train.iters = cap
+    return capped
 
 
 def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
@@ -446,6 +463,7 @@ def fit(
     prior_seconds = time.perf_counter() - fit0
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg))
+    loop_cfg = epoch_capped(cfg, len(data))  # what the loop runs; checkpoints keep the user's cfg
     compile_seconds = compile_kernels(capture, cfg)
     torch.manual_seed(cfg.train.seed)
     state = restore_state(resume_from, cfg, capture) if resume_from else initial_state(capture, cfg, from_prior)
@@ -463,10 +481,10 @@ def fit(
     try:
         while True:
             state.seconds = time.perf_counter() - start
-            prog = progress_of(cfg, state.it, state.seconds)
+            prog = progress_of(loop_cfg, state.it, state.seconds)
             if prog >= 1.0:
                 break
-            loss, mse = fit_step(state, data, cfg, prog)
+            loss, mse = fit_step(state, data, loop_cfg, prog)
             ema_mse = mse if ema_mse is None else 0.9 * ema_mse + 0.1 * mse
             if state.it % 25 == 0:
                 now = time.perf_counter()
@@ -496,6 +514,10 @@ def fit(
     if state.poses is not None:  # align the refined rig back onto the given cameras (pose_refinement's doc)
         state.scene.world_from_field = state.poses.world_from_field()
     save_checkpoint(run_dir, state_dict(state, cfg))
+    capped = loop_cfg is not cfg and state.it >= loop_cfg.train.iters
+    if capped and t.max_seconds and state.seconds < t.max_seconds:
+        state.notes.append(f"stopped after {t.max_epochs:g} epochs ({state.it} iterations over {len(data)} training rays) "
+                           f"at {state.seconds:.0f} s of the {t.max_seconds:g} s budget: longer only overfits (--max-epochs)")
     if state.grown < len(t.grow_at) and state.it > 0:
         state.notes.append(f"the budget ended after {state.grown} of {len(t.grow_at)} growths ({state.it} iterations): "
                            "a larger budget would fit better")
@@ -509,6 +531,8 @@ def fit(
         write_refined_transforms(capture, cfg, refined, run_dir / "refined_transforms.json")
     summary = {
         "iterations": state.it,
+        "epochs": round(state.it * t.batch_rays / len(data), 2),
+        "epoch_cap_iterations": loop_cfg.train.iters if loop_cfg is not cfg else None,
         "train_seconds": round(state.seconds, 2),
         "train_psnr": round(psnr_from_mse(ema_mse), 3) if ema_mse is not None else None,
         "grid_shape": list(state.scene.field.shape),
