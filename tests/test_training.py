@@ -175,6 +175,24 @@ def test_fit_with_coarse_images_first(tmp_path, tiny_capture):
     assert metrics["psnr"] > 20.0  # the plain fit's bar (test_smoke_fit_beats_a_psnr_bar)
 
 
+def test_an_iteration_budget_splits_its_iterations_as_a_time_budget_does():
+    """warp(it / iters) through ``iteration_knots``: 48 % of the iterations before the last growth (at
+    progress 0.3), as a 180 s lego fit; the time part of the progress is unchanged."""
+    cfg = tiny_config(1000)
+    t = cfg.train
+    assert [trainer.progress_of(cfg, it, 0.0) for it in (0, 50, 160, 360, 480, 1000)] == pytest.approx([0, 0.05, 0.1, 0.2, 0.3, 1])
+    assert trainer.progress_of(cfg, 740, 0.0) == pytest.approx(0.65)  # linear between the knots
+    assert [trainer.iteration_fraction(t, p) for p in t.grow_at] == pytest.approx([0.05, 0.16, 0.36, 0.48])
+    cfg.train = dataclasses.replace(t, max_seconds=100.0)
+    assert trainer.progress_of(cfg, 10, 50.0) == 0.5  # the time budget's own fraction when it is ahead
+    # a phase's minimum length is capped at its share of the iterations, which now follows the warp
+    cfg.train = dataclasses.replace(t, min_phase_iters=10**6)
+    state = trainer.TrainState.__new__(trainer.TrainState)
+    state.grown, state.it_at_growth = 1, 50  # the second grid: 16 - 5 = 11 % of the iterations
+    state.it = 159
+    assert not trainer.growth_due(state, cfg, 0.1)
+    state.it = 160
+    assert trainer.growth_due(state, cfg, 0.1)
 def test_epoch_cap_bounds_the_iterations_of_a_time_budget():
     cfg = tiny_config(10**9)
     cfg.train = dataclasses.replace(cfg.train, max_seconds=600.0, max_epochs=24.0, batch_rays=4096)

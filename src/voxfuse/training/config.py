@@ -10,9 +10,10 @@ from ..fields.voxel_field import GridConfig
 
 @dataclass
 class TrainConfig:
-    """The per-scene fitting loop. ``progress = max(iter / iters, seconds / max_seconds)`` drives
-    every schedule (learning-rate decay, grid growth), so a time budget and an iteration budget
-    behave alike; only an iteration budget is bit-for-bit deterministic under a seed."""
+    """The per-scene fitting loop. ``progress = max(warp(iter / iters), seconds / max_seconds)``
+    drives every schedule (learning-rate decay, grid growth; ``iteration_knots``), so a time budget
+    and an iteration budget behave alike; only an iteration budget is bit-for-bit deterministic
+    under a seed."""
 
     iters: int = 20000
     max_seconds: float | None = None
@@ -44,6 +45,11 @@ class TrainConfig:
     tv_density: float = 0.0
     tv_features: float = 1e-3
     grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows
+    # An iteration budget's progress is warp(it / iters), piecewise linear through these
+    # (iteration fraction, progress) knots: the split of a 180 s lego 100x100 fit, whose coarse grids
+    # iterate faster, so a time budget does 48 % of its iterations before the last growth at 30 %
+    # of its time (docs/benchmarks.md). Without it an iteration budget gives the finest grid 70 %.
+    iteration_knots: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.05, 0.05), (0.16, 0.1), (0.36, 0.2), (0.48, 0.3), (1.0, 1.0))
     # Coarse images first (training/frames.py, TrainFrames.pooled): before the last growth the rays
     # come from the training images pooled by 2^(growths left), halved until the pooled image keeps
     # pool_min_side pixels on its short side (400x400 with 100: 4, 4, 4, 2, then 1); 0 = off.
@@ -103,7 +109,9 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "RunConfig":
-        train = TrainConfig(**{**d.get("train", {}), "grow_at": tuple(d.get("train", {}).get("grow_at", ()))})
+        saved = d.get("train", {})
+        train = TrainConfig(**{**saved, "grow_at": tuple(saved.get("grow_at", ())),
+                               **({"iteration_knots": tuple(map(tuple, saved["iteration_knots"]))} if "iteration_knots" in saved else {})})
         grid = GridConfig(**d.get("grid", {}))
         rest = {k: v for k, v in d.items() if k not in ("train", "grid")}
         if rest.get("bbox") is not None:

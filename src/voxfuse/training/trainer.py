@@ -215,10 +215,22 @@ def epoch_capped(cfg: RunConfig, n_rays: int) -> RunConfig:
     return capped
 
 
+def iteration_progress(t, fraction: float) -> float:
+    """``warp(fraction)`` of an iteration budget (``TrainConfig.iteration_knots``)."""
+    x, y = zip(*t.iteration_knots)
+    return float(np.interp(fraction, x, y))
+
+
+def iteration_fraction(t, progress: float) -> float:
+    """The inverse: the fraction of an iteration budget at which ``progress`` is reached."""
+    x, y = zip(*t.iteration_knots)
+    return float(np.interp(progress, y, x))
+
+
 def progress_of(cfg: RunConfig, it: int, seconds: float) -> float:
-    """``max(it / iters, seconds / max_seconds)``: the fraction of the budget used (1 with
-    ``iters == 0``)."""
-    p = it / cfg.train.iters if cfg.train.iters > 0 else 1.0  # iters 0: no training (the prior's prediction is the run)
+    """``max(warp(it / iters), seconds / max_seconds)``: the fraction of the budget used (1 with
+    ``iters == 0``; :func:`iteration_progress`)."""
+    p = iteration_progress(cfg.train, it / cfg.train.iters) if cfg.train.iters > 0 else 1.0  # iters 0: the prior alone
     if cfg.train.max_seconds:
         p = max(p, seconds / cfg.train.max_seconds)
     return p
@@ -294,7 +306,7 @@ def growth_due(state: TrainState, cfg: RunConfig, progress: float) -> bool:
     k = state.grown
     if k >= len(t.grow_at) or progress < t.grow_at[k]:
         return False
-    share = (t.grow_at[k] - (t.grow_at[k - 1] if k else 0.0)) * t.iters
+    share = (iteration_fraction(t, t.grow_at[k]) - (iteration_fraction(t, t.grow_at[k - 1]) if k else 0.0)) * t.iters
     if state.it - state.it_at_growth < min(t.min_phase_iters, int(share)):
         return False
     return k > 0 or int(state.scene.field.occupancy(t.occupancy_alpha).sum()) >= MIN_OCCUPIED_CELLS
