@@ -49,7 +49,8 @@ class TrainConfig:
     # (iteration fraction, progress) knots: the split of a 180 s lego 100x100 fit, whose coarse grids
     # iterate faster, so a time budget does 48 % of its iterations before the last growth at 30 %
     # of its time (docs/benchmarks.md). Without it an iteration budget gives the finest grid 70 %.
-    iteration_knots: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.05, 0.05), (0.16, 0.1), (0.36, 0.2), (0.48, 0.3), (1.0, 1.0))
+    iteration_knots: tuple[tuple[float, float], ...] = (
+        (0.0, 0.0), (0.05, 0.05), (0.16, 0.1), (0.36, 0.2), (0.48, 0.3), (1.0, 1.0))
     # Coarse images first (training/frames.py, TrainFrames.pooled): before the last growth the rays
     # come from the training images pooled by 2^(growths left), halved until the pooled image keeps
     # pool_min_side pixels on its short side (400x400 with 100: 4, 4, 4, 2, then 1); 0 = off.
@@ -109,9 +110,11 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "RunConfig":
-        saved = d.get("train", {})
-        train = TrainConfig(**{**saved, "grow_at": tuple(saved.get("grow_at", ())),
-                               **({"iteration_knots": tuple(map(tuple, saved["iteration_knots"]))} if "iteration_knots" in saved else {})})
+        saved = dict(d.get("train", {}))
+        saved["grow_at"] = tuple(saved.get("grow_at", ()))
+        if "iteration_knots" in saved:  # JSON lists back to tuples
+            saved["iteration_knots"] = tuple(map(tuple, saved["iteration_knots"]))
+        train = TrainConfig(**saved)
         grid = GridConfig(**d.get("grid", {}))
         rest = {k: v for k, v in d.items() if k not in ("train", "grid")}
         if rest.get("bbox") is not None:

@@ -36,7 +36,7 @@ from ..rendering.render import RenderSettings, render_rays
 from ..runs import Background, FittedScene, border_colour
 from ..types import Capture
 from .checkpoint import BackgroundCheckpointer, save_checkpoint
-from .config import RunConfig
+from .config import RunConfig, TrainConfig
 from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
@@ -215,13 +215,13 @@ def epoch_capped(cfg: RunConfig, n_rays: int) -> RunConfig:
     return capped
 
 
-def iteration_progress(t, fraction: float) -> float:
+def iteration_progress(t: TrainConfig, fraction: float) -> float:
     """``warp(fraction)`` of an iteration budget (``TrainConfig.iteration_knots``)."""
     x, y = zip(*t.iteration_knots)
     return float(np.interp(fraction, x, y))
 
 
-def iteration_fraction(t, progress: float) -> float:
+def iteration_fraction(t: TrainConfig, progress: float) -> float:
     """The inverse: the fraction of an iteration budget at which ``progress`` is reached."""
     x, y = zip(*t.iteration_knots)
     return float(np.interp(progress, y, x))
