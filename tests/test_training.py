@@ -193,6 +193,8 @@ def test_an_iteration_budget_splits_its_iterations_as_a_time_budget_does():
     assert not trainer.growth_due(state, cfg, 0.1)
     state.it = 160
     assert trainer.growth_due(state, cfg, 0.1)
+
+
 def test_epoch_cap_bounds_the_iterations_of_a_time_budget():
     cfg = tiny_config(10**9)
     cfg.train = dataclasses.replace(cfg.train, max_seconds=600.0, max_epochs=24.0, batch_rays=4096)
