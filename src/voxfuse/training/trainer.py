@@ -210,9 +210,7 @@ def epoch_capped(cfg: RunConfig, n_rays: int) -> RunConfig:
     cap = max(math.ceil(t.max_epochs * n_rays / t.batch_rays), t.min_phase_iters * (len(t.grow_at) + 1))
     if cap >= t.iters:
         return cfg
-    capped = RunConfig.from_dict(cfg.to_dict())
-    capped.train.iters = cap
-    return capped
+    return dataclasses.replace(cfg, train=dataclasses.replace(t, iters=cap))
 
 
 def iteration_progress(t: TrainConfig, fraction: float) -> float:
