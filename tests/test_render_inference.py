@@ -146,3 +146,54 @@ def test_a_scene_in_its_own_frame_renders_world_cameras_moved_into_it():
     np.testing.assert_allclose(z_w, 1.25 * z_f, rtol=1e-4, atol=1e-4)
     pts = np.random.default_rng(0).normal(size=(10, 3))
     np.testing.assert_allclose(moved.field_points(moved.world_points(pts)), pts, atol=1e-9)
+
+
+def test_deferred_shading_decodes_the_weight_averaged_features_once_per_ray():
+    """``deferred`` (the viewer's moving frames): per ray, ``c = sigmoid(F[:3] + MLP(F, gamma(d)))``
+    of ``F = sum w F(x) / sum w``, composited as ``(sum w) c + (1 - sum w) c_bg``; against an
+    explicit loop over the rays. Depth and opacity are those of the per-sample render."""
+    from voxfuse.encoders.positional import positional_encoding
+    from voxfuse.rendering.interp import trilinear
+
+    field = random_field()
+    pose = look_at_pose(np.array([0.3, -2.6, 0.8]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    rays = view_rays(np.array([70.0, 70.0, 24.0, 24.0]), pose, 48, 48)
+    occ, bg = field.occupancy(1e-4), torch.tensor([0.2, 0.4, 0.9])
+    per_sample = render_chunked(field, rays, occ, bg, RenderSettings(weight_threshold=1e-3), chunk=700)
+    deferred = render_chunked(field, rays, occ, bg, RenderSettings(weight_threshold=1e-3, deferred=True), chunk=700)
+    torch.testing.assert_close(deferred.opacity, per_sample.opacity)
+    torch.testing.assert_close(deferred.depth, per_sample.depth)
+    samples, alpha = march_visible(rays, field.lo, field.hi, occ, field.step, field.density_grid(), 1e-3)
+    from voxfuse.rendering.compositing import weights_from_alphas
+
+    w = weights_from_alphas(samples, alpha)
+    feat = trilinear(field.features, field._coords(samples.positions)).detach()
+    expected = bg.expand(len(rays), 3).clone()
+    for r in range(len(rays)):
+        mine = samples.ray_ids == r
+        total = w[mine].sum()
+        if total == 0:
+            continue
+        f = (w[mine, None] * feat[mine]).sum(0, keepdim=True) / total
+        with torch.no_grad():
+            c = torch.sigmoid(f[:, :3] + field.mlp(f, positional_encoding(rays.dirs[r : r + 1], field.cfg.dir_freqs),
+                                                   torch.zeros(1, dtype=torch.long)))[0]
+        expected[r] = total * c + (1 - total) * bg
+    assert (per_sample.opacity > 0.9).sum() > 100 and (per_sample.opacity < 0.1).sum() > 100
+    torch.testing.assert_close(deferred.rgb, expected, rtol=1e-4, atol=2e-5)
+    assert (deferred.rgb - per_sample.rgb).abs().max() > 1e-3  # random features along rays: not the same image
+
+
+def test_deferred_shading_equals_per_sample_shading_where_features_are_constant():
+    """With one feature vector everywhere every sample has the same colour, so decoding the mean
+    once per ray is exact."""
+    field = random_field()
+    field.features[:] = torch.randn(field.cfg.n_features, generator=torch.Generator().manual_seed(5))
+    pose = look_at_pose(np.array([0.3, -2.6, 0.8]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    rays = view_rays(np.array([70.0, 70.0, 24.0, 24.0]), pose, 48, 48)
+    occ, bg = field.occupancy(1e-4), torch.tensor([0.2, 0.4, 0.9])
+    settings = RenderSettings(weight_threshold=1e-2, step_scale=3.0)
+    per_sample = render_chunked(field, rays, occ, bg, settings)
+    deferred = render_chunked(field, rays, occ, bg, dataclasses.replace(settings, deferred=True))
+    assert (per_sample.opacity > 0.9).sum() > 100
+    torch.testing.assert_close(deferred.rgb, per_sample.rgb, rtol=1e-4, atol=2e-5)

@@ -192,6 +192,31 @@ class VoxelField:
         feat = self._lookup(self.features, self._coords(positions), sink)
         return torch.sigmoid(feat[:, :3] + self.mlp(feat, dir_enc, ray_ids))
 
+    def deferred_rgb(self, samples, weights: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
+        """One colour per ray ``[n_rays, 3]`` decoded from its weight-averaged features (deferred
+        shading, as SNeRG does for its view-dependent term): ``F_r = sum_i w_i F(x_i) / sum_i w_i``
+        over the ray's samples, ``c_r = sigmoid(F_r[:3] + MLP(F_r, gamma(d_r)))``. Equal to the
+        composite of :meth:`rgb` where a ray's features do not change along it (one surface); a
+        ray without weight gets ``sigmoid(0)``. No gradients. ``samples``: the packed samples
+        (positions, ray ids, ``n_rays``) the weights ``[n_samples]`` belong to."""
+        with torch.no_grad():
+            feat = self._lookup(self.features, self._coords(samples.positions), None)
+            ids = samples.ray_ids
+            total = torch.zeros(samples.n_rays, dtype=weights.dtype).index_add_(0, ids, weights)
+            mean = torch.zeros(samples.n_rays, feat.shape[1], dtype=feat.dtype).index_add_(0, ids, weights[:, None] * feat)
+            mean /= total.clamp_min(1e-12)[:, None]
+            rgb = torch.full((samples.n_rays, 3), 0.5, dtype=feat.dtype)
+            hit = (total > 0).nonzero()[:, 0]
+            if not len(hit):
+                return rgb
+            f = mean[hit]
+            if not self.use_decoder:
+                rgb[hit] = torch.sigmoid(f[:, :3])
+            else:
+                dir_enc = positional_encoding(ray_dirs[hit], self.cfg.dir_freqs)
+                rgb[hit] = torch.sigmoid(f[:, :3] + self.mlp(f, dir_enc, torch.arange(len(hit))))
+            return rgb
+
     def _rgb_no_grad(self, positions: torch.Tensor, dir_enc: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
         """:meth:`rgb` without gradients: the feature lookup and the decoder's first layer in one
         kernel (:func:`~voxfuse.rendering.kernels.trilinear_linear_relu`), then its other layers."""

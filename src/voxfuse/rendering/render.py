@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..types import Rays, RenderOutput
-from .compositing import accumulate, composite, weights_from_alphas
+from .compositing import accumulate, accumulate_deferred, composite, weights_from_alphas
 from .sampling import DensityGrid, block_occupancy, march_rays, march_visible
 
 
@@ -41,17 +41,23 @@ class RadianceField(Protocol):
 
     def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor: ...
 
+    def deferred_rgb(self, samples, weights: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor: ...
+
 
 @dataclass
 class RenderSettings:
     """``weight_threshold``: samples of lower compositing weight are skipped (0 = keep all);
     ``step_scale``: sample spacing in units of the field's own step (1 = as trained; the viewer's
-    moving frames take 2: half the samples, the same quadrature ``alpha = 1 - exp(-sigma step)``)."""
+    moving frames take 3: a third of the samples, the same quadrature ``alpha = 1 - exp(-sigma step)``);
+    ``deferred``: decode colour once per ray from its weight-averaged features instead of once per
+    sample (:meth:`~voxfuse.fields.voxel_field.VoxelField.deferred_rgb`; rendering without gradients
+    and with a weight threshold only: the viewer's moving frames)."""
 
     near: float = 0.0
     far: float = 1e10
     weight_threshold: float = 1e-4
     step_scale: float = 1.0
+    deferred: bool = False
 
 
 def render_rays(
@@ -100,8 +106,11 @@ def render_chunked(
                 samples, alpha = march_visible(part, field.lo, field.hi, occupancy, field.step * settings.step_scale,
                                                field.density_grid(), settings.weight_threshold, settings.near,
                                                settings.far, blocks=blocks)
-                rgb = field.rgb(samples.positions, part.dirs, samples.ray_ids)
-                outs.append(accumulate(samples, weights_from_alphas(samples, alpha), rgb, bg))
+                w = weights_from_alphas(samples, alpha)
+                if settings.deferred:
+                    outs.append(accumulate_deferred(samples, w, field.deferred_rgb(samples, w, part.dirs), bg))
+                else:
+                    outs.append(accumulate(samples, w, field.rgb(samples.positions, part.dirs, samples.ray_ids), bg))
             else:
                 outs.append(render_rays(field, part, occupancy, bg, settings, blocks=blocks))
     return RenderOutput(
