@@ -2,6 +2,8 @@
 against its dense counterpart on the densified grid, forward and backward, gradcheck in float64,
 and whole renders of a field against the dense field with the same values."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -171,6 +173,9 @@ def test_sparse_field_renders_as_the_dense_field_with_the_same_values(keep):
     assert a.opacity.max() > 0.5  # the scene is not empty
     for x, y in ((a.rgb, b.rgb), (a.depth, b.depth), (a.opacity, b.opacity)):
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+    deferred = dataclasses.replace(settings, deferred=True)  # the viewer's moving frames
+    a, b = (render_chunked(f, rays, occ, bg, deferred, blocks=block_occupancy(occ)) for f in (dense, sparse))
+    torch.testing.assert_close(a.rgb, b.rgb, rtol=1e-4, atol=1e-4)
     # training path: the same loss gives the same gradients on the rows as on the dense vertices
     offsets = np.random.default_rng(3).random(len(rays))
     outs = [render_rays(f, rays, occ, bg, settings, offsets) for f in (dense, sparse)]

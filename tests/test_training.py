@@ -167,7 +167,9 @@ def test_coarse_images_first_schedule(tiny_capture):
 
 def test_fit_with_coarse_images_first(tmp_path, tiny_capture):
     cfg = tiny_config(300)
-    cfg.train = dataclasses.replace(cfg.train, pool_min_side=8)  # 32x32 views: 4x, then 2x, then full
+    # 32x32 views: 4x, then 2x, then full; growing early, as a capture large enough to pool does
+    # (the later growths leave the full images 72 of the 300 iterations: 19.3 dB)
+    cfg.train = dataclasses.replace(cfg.train, pool_min_side=8, early_growth_rays=1000)
     summary = trainer.fit(tiny_capture, cfg, tmp_path / "run", show_progress=False)
     assert summary["iterations"] == 300 and summary["growths"] == len(cfg.train.grow_at)
     scene, _, _ = load_run(tmp_path / "run")
@@ -176,23 +178,23 @@ def test_fit_with_coarse_images_first(tmp_path, tiny_capture):
 
 
 def test_an_iteration_budget_splits_its_iterations_as_a_time_budget_does():
-    """warp(it / iters) through ``iteration_knots``: 48 % of the iterations before the last growth (at
-    progress 0.3), as a 180 s lego fit; the time part of the progress is unchanged."""
+    """warp(it / iters) through ``iteration_knots``: 76 % of the iterations before the last growth (at
+    progress 0.55), as a 180 s lego fit; the time part of the progress is unchanged."""
     cfg = tiny_config(1000)
     t = cfg.train
-    assert [trainer.progress_of(cfg, it, 0.0) for it in (0, 50, 160, 360, 480, 1000)] == pytest.approx([0, 0.05, 0.1, 0.2, 0.3, 1])
-    assert trainer.progress_of(cfg, 740, 0.0) == pytest.approx(0.65)  # linear between the knots
-    assert [trainer.iteration_fraction(t, p) for p in t.grow_at] == pytest.approx([0.05, 0.16, 0.36, 0.48])
+    assert [trainer.progress_of(cfg, it, 0.0) for it in (0, 80, 400, 630, 760, 1000)] == pytest.approx([0, 0.1, 0.25, 0.4, 0.55, 1])
+    assert trainer.progress_of(cfg, 880, 0.0) == pytest.approx(0.775)  # linear between the knots
+    assert [trainer.iteration_fraction(t, p) for p in t.grow_at] == pytest.approx([0.08, 0.4, 0.63, 0.76])
     cfg.train = dataclasses.replace(t, max_seconds=100.0)
     assert trainer.progress_of(cfg, 10, 50.0) == 0.5  # the time budget's own fraction when it is ahead
     # a phase's minimum length is capped at its share of the iterations, which now follows the warp
     cfg.train = dataclasses.replace(t, min_phase_iters=10**6)
     state = trainer.TrainState.__new__(trainer.TrainState)
-    state.grown, state.it_at_growth = 1, 50  # the second grid: 16 - 5 = 11 % of the iterations
-    state.it = 159
-    assert not trainer.growth_due(state, cfg, 0.1)
-    state.it = 160
-    assert trainer.growth_due(state, cfg, 0.1)
+    state.grown, state.it_at_growth = 1, 80  # the second grid: 40 - 8 = 32 % of the iterations
+    state.it = 399
+    assert not trainer.growth_due(state, cfg, 0.25)
+    state.it = 400
+    assert trainer.growth_due(state, cfg, 0.25)
 
 
 def test_epoch_cap_bounds_the_iterations_of_a_time_budget():
@@ -205,6 +207,28 @@ def test_epoch_cap_bounds_the_iterations_of_a_time_budget():
     assert trainer.epoch_capped(cfg, 1_000_000) is cfg  # an iteration budget below the cap stands
     cfg.train = dataclasses.replace(cfg.train, iters=10**9, max_epochs=0.0)
     assert trainer.epoch_capped(cfg, 1_000_000) is cfg  # 0 = no cap
+
+
+def test_captures_with_many_rays_grow_early():
+    from voxfuse.training.config import EARLY_GROW_AT, EARLY_ITERATION_KNOTS
+
+    cfg = tiny_config(1000)
+    cfg.train = dataclasses.replace(cfg.train, early_growth_rays=4_000_000)
+    assert trainer.growth_schedule(cfg, 1_000_000) is cfg  # lego 100x100: the later default
+    early = trainer.growth_schedule(cfg, 16_000_000)  # lego 400x400
+    assert early.train.grow_at == EARLY_GROW_AT and early.train.iteration_knots == EARLY_ITERATION_KNOTS
+    assert cfg.train.grow_at != EARLY_GROW_AT  # the user's cfg kept
+    assert early.train.grow_at[-1] < cfg.train.grow_at[-1]
+    cfg.train = dataclasses.replace(cfg.train, early_growth_rays=0)
+    assert trainer.growth_schedule(cfg, 16_000_000) is cfg  # 0 = never
+
+
+def test_the_summary_says_which_growth_points_a_fit_used(tmp_path, tiny_capture):
+    cfg = tiny_config(60)
+    cfg.train = dataclasses.replace(cfg.train, early_growth_rays=1000, min_phase_iters=5)  # the tiny capture has 21 504 rays
+    summary = trainer.fit(tiny_capture, cfg, tmp_path / "run", show_progress=False)
+    assert summary["grow_at"] == list(trainer.EARLY_GROW_AT)
+    assert load_checkpoint(tmp_path / "run")["config"]["train"]["early_growth_rays"] == 1000
 
 
 def test_a_long_time_budget_ends_at_the_epoch_cap(tmp_path, tiny_capture):

@@ -40,7 +40,7 @@ from ..errors import VoxfuseError
 from ..fields.voxel_field import VoxelField, box_shape
 from ..rendering.interp import trilinear
 from ..sim.procedural import render_capture
-from ..training.config import RunConfig, TrainConfig
+from ..training.config import EARLY_GROW_AT, EARLY_ITERATION_KNOTS, RunConfig, TrainConfig
 from ..training.frames import TrainFrames
 from ..training.optim import SparseGridAdam
 from ..training.trainer import TrainState, fit_step, grow, initial_state
@@ -242,9 +242,12 @@ def install_field(state: TrainState, field: VoxelField, cfg: RunConfig) -> None:
 
 
 def stream_run_config(cfg: RunConfig) -> RunConfig:
-    """The run config a stream fits with: growth keeps the box (``tighten_alpha = 0``)."""
+    """The run config a stream fits with: growth keeps the box (``tighten_alpha = 0``) and comes
+    early (``EARLY_GROW_AT``, all four growths before ``stream_progress_cap``, 0.5), so the map
+    reaches the finest grid while frames still arrive."""
     out = RunConfig.from_dict(cfg.to_dict())
-    out.train = dataclasses.replace(out.train, tighten_alpha=0.0)
+    out.train = dataclasses.replace(out.train, tighten_alpha=0.0, grow_at=EARLY_GROW_AT,
+                                    iteration_knots=EARLY_ITERATION_KNOTS)
     return out
 
 

@@ -8,6 +8,12 @@ from dataclasses import dataclass, field
 from ..fields.voxel_field import GridConfig
 
 
+#: The growth points of large captures (``TrainConfig.early_growth_rays``) and the split of
+#: iterations they give a 180 s lego 100x100 fit (48 % of them before the last growth at 30 %).
+EARLY_GROW_AT = (0.05, 0.1, 0.2, 0.3)
+EARLY_ITERATION_KNOTS = ((0.0, 0.0), (0.05, 0.05), (0.16, 0.1), (0.36, 0.2), (0.48, 0.3), (1.0, 1.0))
+
+
 @dataclass
 class TrainConfig:
     """The per-scene fitting loop. ``progress = max(warp(iter / iters), seconds / max_seconds)``
@@ -44,13 +50,22 @@ class TrainConfig:
     # the room -0.61 dB); density smoothing only hurt.
     tv_density: float = 0.0
     tv_features: float = 1e-3
-    grow_at: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)  # progress at which the grid grows
+    # Progress at which the grid grows. Chosen on lego 100x100's validation views at 180 s
+    # (docs/validation.md): (0.05, 0.1, 0.2, 0.3) 34.17 dB, (0.1, 0.2, 0.35, 0.5) 34.66,
+    # (0.1, 0.25, 0.4, 0.55) 34.71, (0.15, 0.3, 0.45, 0.6) 34.58: the coarser grids iterate
+    # faster, and more of their iterations pay.
+    grow_at: tuple[float, ...] = (0.1, 0.25, 0.4, 0.55)
     # An iteration budget's progress is warp(it / iters), piecewise linear through these
-    # (iteration fraction, progress) knots: the split of a 180 s lego 100x100 fit, whose coarse grids
-    # iterate faster, so a time budget does 48 % of its iterations before the last growth at 30 %
-    # of its time (docs/benchmarks.md). Without it an iteration budget gives the finest grid 70 %.
+    # (iteration fraction, progress) knots: the split of that 180 s lego fit, which does 76 % of its
+    # iterations before the last growth at 55 % of its time (docs/benchmarks.md). Without it an
+    # iteration budget gives the finest grid 45 % of its iterations instead of 24 %.
     iteration_knots: tuple[tuple[float, float], ...] = (
-        (0.0, 0.0), (0.05, 0.05), (0.16, 0.1), (0.36, 0.2), (0.48, 0.3), (1.0, 1.0))
+        (0.0, 0.0), (0.08, 0.1), (0.4, 0.25), (0.63, 0.4), (0.76, 0.55), (1.0, 1.0))
+    # A capture with more training rays than this grows early instead (EARLY_GROW_AT and its knots;
+    # trainer.growth_schedule; 0 = never): lego 400x400 (16 M rays, 600 s) scored 33.14 dB on val
+    # growing early, 32.80 and 32.76 growing later, while lego 100x100 (1 M rays) gains 0.5 dB from
+    # later growth; the room (5 M rays) is the same either way. Chosen from those two scenes.
+    early_growth_rays: int = 4_000_000
     # Coarse images first (training/frames.py, TrainFrames.pooled): before the last growth the rays
     # come from the training images pooled by 2^(growths left), halved until the pooled image keeps
     # pool_min_side pixels on its short side (400x400 with 100: 4, 4, 4, 2, then 1); 0 = off.

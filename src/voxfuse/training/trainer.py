@@ -36,7 +36,7 @@ from ..rendering.render import RenderSettings, render_rays
 from ..runs import Background, FittedScene, border_colour
 from ..types import Capture
 from .checkpoint import BackgroundCheckpointer, save_checkpoint
-from .config import RunConfig, TrainConfig
+from .config import EARLY_GROW_AT, EARLY_ITERATION_KNOTS, RunConfig, TrainConfig
 from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
@@ -197,6 +197,16 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
         appearance = FrameAppearance(len(capture.splits["train"]), cfg.train.lr_appearance, saved.get("appearance"))
     return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
                       poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []), capture)
+
+
+def growth_schedule(cfg: RunConfig, n_rays: int) -> RunConfig:
+    """``cfg`` with the early growth points (``EARLY_GROW_AT`` and their ``EARLY_ITERATION_KNOTS``)
+    when the capture has more than ``early_growth_rays`` training rays (``TrainConfig``'s comment
+    says why); ``cfg`` itself otherwise."""
+    t = cfg.train
+    if t.early_growth_rays <= 0 or n_rays <= t.early_growth_rays:
+        return cfg
+    return dataclasses.replace(cfg, train=dataclasses.replace(t, grow_at=EARLY_GROW_AT, iteration_knots=EARLY_ITERATION_KNOTS))
 
 
 def epoch_capped(cfg: RunConfig, n_rays: int) -> RunConfig:
@@ -473,7 +483,7 @@ def fit(
     prior_seconds = time.perf_counter() - fit0
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg))
-    loop_cfg = epoch_capped(cfg, len(data))  # what the loop runs; checkpoints keep the user's cfg
+    loop_cfg = epoch_capped(growth_schedule(cfg, len(data)), len(data))  # what the loop runs; checkpoints keep the user's cfg
     compile_seconds = compile_kernels(capture, cfg)
     torch.manual_seed(cfg.train.seed)
     state = restore_state(resume_from, cfg, capture) if resume_from else initial_state(capture, cfg, from_prior)
@@ -524,7 +534,7 @@ def fit(
     if state.poses is not None:  # align the refined rig back onto the given cameras (pose_refinement's doc)
         state.scene.world_from_field = state.poses.world_from_field()
     save_checkpoint(run_dir, state_dict(state, cfg))
-    capped = loop_cfg is not cfg and state.it >= loop_cfg.train.iters
+    capped = loop_cfg.train.iters < t.iters and state.it >= loop_cfg.train.iters
     if capped and t.max_seconds and state.seconds < t.max_seconds:
         state.notes.append(f"stopped after {t.max_epochs:g} epochs ({state.it} iterations over {len(data)} training rays) "
                            f"at {state.seconds:.0f} s of the {t.max_seconds:g} s budget: longer only overfits (--max-epochs)")
@@ -542,7 +552,8 @@ def fit(
     summary = {
         "iterations": state.it,
         "epochs": round(state.it * t.batch_rays / len(data), 2),
-        "epoch_cap_iterations": loop_cfg.train.iters if loop_cfg is not cfg else None,
+        "epoch_cap_iterations": loop_cfg.train.iters if loop_cfg.train.iters < t.iters else None,
+        "grow_at": list(loop_cfg.train.grow_at),
         "train_seconds": round(state.seconds, 2),
         "train_psnr": round(psnr_from_mse(ema_mse), 3) if ema_mse is not None else None,
         "grid_shape": list(state.scene.field.shape),

@@ -2,8 +2,9 @@
 browser's camera, on a background thread.
 
 For every connected browser the render thread keeps the camera it last reported. While the camera
-moves it renders small frames (:class:`MovingResolution` picks the size for about 0.1 s a frame,
-skipping samples of low compositing weight, ``MOVING_WEIGHT_THRESHOLD``);
+moves it renders quick frames (:class:`MovingResolution` picks the size for about 0.1 s a frame;
+fewer samples, ``MOVING_WEIGHT_THRESHOLD`` and ``MOVING_STEP_SCALE``, and colour decoded once per
+ray, ``MOVING_DEFERRED``);
 once the camera has been still for ``still_s`` it renders the full-quality frame (long side
 ``full_size``), in bands of rows so that a new camera movement interrupts it. Frames go to the
 browser as the scene's background image (JPEG). Nothing here blocks viser's event loop: camera
@@ -55,6 +56,11 @@ MOVING_WEIGHT_THRESHOLD = 1e-2
 #: lego, 256x256, one thread, threshold 1e-2, idle machine (2026-12-15): 115 ms a frame at 2x
 #: (48.6 dB PSNR against the full-quality frame), 92 ms at 3x (44.3 dB), 82 ms at 4x (39.3 dB).
 MOVING_STEP_SCALE = 3.0
+#: Moving frames decode colour once per ray from the weight-averaged features
+#: (``RenderSettings.deferred``): same field, 256x256, step 3x, threshold 1e-2, one thread, idle
+#: machine (2026-12-15, tenth session): 99 -> 76 ms a frame, 44.7 -> 38.7 dB PSNR against the
+#: full-quality frame.
+MOVING_DEFERRED = True
 MAX_FRUSTA = 300
 
 
@@ -409,7 +415,8 @@ class Viewer:
         t0 = time.perf_counter()
         threshold = FULL_WEIGHT_THRESHOLD if job.full else MOVING_WEIGHT_THRESHOLD
         settings = dataclasses.replace(scene.settings, weight_threshold=max(threshold, scene.settings.weight_threshold),
-                                       step_scale=1.0 if job.full else MOVING_STEP_SCALE)
+                                       step_scale=1.0 if job.full else MOVING_STEP_SCALE,
+                                       deferred=not job.full and MOVING_DEFERRED)
         scene = scene.with_settings(settings)
         interrupted = (lambda: job.view.moved_at > job.started) if job.full else (lambda: False)
         out = render_in_bands(scene, intr, pose, height, width, interrupted=interrupted)
