@@ -209,26 +209,29 @@ def test_epoch_cap_bounds_the_iterations_of_a_time_budget():
     assert trainer.epoch_capped(cfg, 1_000_000) is cfg  # 0 = no cap
 
 
-def test_captures_with_many_rays_grow_early():
+def test_large_captures_and_captures_with_depth_grow_early():
     from voxfuse.training.config import EARLY_GROW_AT, EARLY_ITERATION_KNOTS
 
     cfg = tiny_config(1000)
     cfg.train = dataclasses.replace(cfg.train, early_growth_rays=4_000_000)
-    assert trainer.growth_schedule(cfg, 1_000_000) is cfg  # lego 100x100: the later default
-    early = trainer.growth_schedule(cfg, 16_000_000)  # lego 400x400
-    assert early.train.grow_at == EARLY_GROW_AT and early.train.iteration_knots == EARLY_ITERATION_KNOTS
-    assert cfg.train.grow_at != EARLY_GROW_AT  # the user's cfg kept
-    assert early.train.grow_at[-1] < cfg.train.grow_at[-1]
+    assert trainer.growth_schedule(cfg, 1_000_000, False) is cfg  # lego 100x100: the later default
+    for n_rays, depth in ((16_000_000, False), (131_072, True)):  # lego 400x400; 8 chair views with depth
+        early = trainer.growth_schedule(cfg, n_rays, depth)
+        assert early.train.grow_at == EARLY_GROW_AT and early.train.iteration_knots == EARLY_ITERATION_KNOTS
+    assert cfg.train.grow_at != EARLY_GROW_AT and early.train.grow_at[-1] < cfg.train.grow_at[-1]  # the user's cfg kept
     cfg.train = dataclasses.replace(cfg.train, early_growth_rays=0)
-    assert trainer.growth_schedule(cfg, 16_000_000) is cfg  # 0 = never
+    assert trainer.growth_schedule(cfg, 10, False).train.grow_at == EARLY_GROW_AT  # 0 = always early
 
 
 def test_the_summary_says_which_growth_points_a_fit_used(tmp_path, tiny_capture):
     cfg = tiny_config(60)
-    cfg.train = dataclasses.replace(cfg.train, early_growth_rays=1000, min_phase_iters=5)  # the tiny capture has 21 504 rays
+    cfg.train = dataclasses.replace(cfg.train, depth_weight=0.0, min_phase_iters=5)  # colour only, 21 504 rays
     summary = trainer.fit(tiny_capture, cfg, tmp_path / "run", show_progress=False)
+    assert summary["grow_at"] == list(cfg.train.grow_at) != list(trainer.EARLY_GROW_AT)
+    cfg.train = dataclasses.replace(cfg.train, early_growth_rays=1000)  # now a large capture
+    summary = trainer.fit(tiny_capture, cfg, tmp_path / "run2", show_progress=False)
     assert summary["grow_at"] == list(trainer.EARLY_GROW_AT)
-    assert load_checkpoint(tmp_path / "run")["config"]["train"]["early_growth_rays"] == 1000
+    assert load_checkpoint(tmp_path / "run2")["config"]["train"]["early_growth_rays"] == 1000  # the user's cfg kept
 
 
 def test_a_long_time_budget_ends_at_the_epoch_cap(tmp_path, tiny_capture):

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from ..fields.voxel_field import GridConfig
 
 
-#: The growth points of large captures (``TrainConfig.early_growth_rays``) and the split of
+#: The growth points of large captures and of those with depth (``TrainConfig.early_growth_rays``) and the split of
 #: iterations they give a 180 s lego 100x100 fit (48 % of them before the last growth at 30 %).
 EARLY_GROW_AT = (0.05, 0.1, 0.2, 0.3)
 EARLY_ITERATION_KNOTS = ((0.0, 0.0), (0.05, 0.05), (0.16, 0.1), (0.36, 0.2), (0.48, 0.3), (1.0, 1.0))
@@ -61,10 +61,12 @@ class TrainConfig:
     # iteration budget gives the finest grid 45 % of its iterations instead of 24 %.
     iteration_knots: tuple[tuple[float, float], ...] = (
         (0.0, 0.0), (0.08, 0.1), (0.4, 0.25), (0.63, 0.4), (0.76, 0.55), (1.0, 1.0))
-    # A capture with more training rays than this grows early instead (EARLY_GROW_AT and its knots;
-    # trainer.growth_schedule; 0 = never): lego 400x400 (16 M rays, 600 s) scored 33.14 dB on val
-    # growing early, 32.80 and 32.76 growing later, while lego 100x100 (1 M rays) gains 0.5 dB from
-    # later growth; the room (5 M rays) is the same either way. Chosen from those two scenes.
+    # These later growths are for colour-only captures of up to early_growth_rays training rays;
+    # larger ones, and captures whose depth is fitted (depth_weight > 0), grow at EARLY_GROW_AT
+    # with its knots (trainer.growth_schedule; early_growth_rays 0 = always early). Measured: lego
+    # 400x400 (16 M rays, 600 s) val 33.14 dB growing early, 32.80 and 32.76 later; the 8-view
+    # chairs with depth (0.13 M rays) F-score 0.814 early, 0.753 later; the room (depth, 5 M rays)
+    # the same either way; lego 100x100 (1 M rays, no depth) +0.5 dB later (docs/validation.md).
     early_growth_rays: int = 4_000_000
     # Coarse images first (training/frames.py, TrainFrames.pooled): before the last growth the rays
     # come from the training images pooled by 2^(growths left), halved until the pooled image keeps

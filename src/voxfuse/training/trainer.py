@@ -199,12 +199,12 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
                       poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []), capture)
 
 
-def growth_schedule(cfg: RunConfig, n_rays: int) -> RunConfig:
+def growth_schedule(cfg: RunConfig, n_rays: int, fits_depth: bool) -> RunConfig:
     """``cfg`` with the early growth points (``EARLY_GROW_AT`` and their ``EARLY_ITERATION_KNOTS``)
-    when the capture has more than ``early_growth_rays`` training rays (``TrainConfig``'s comment
-    says why); ``cfg`` itself otherwise."""
+    when the capture has more than ``early_growth_rays`` training rays or its depth is fitted
+    (``TrainConfig``'s comment says why); ``cfg`` itself otherwise."""
     t = cfg.train
-    if t.early_growth_rays <= 0 or n_rays <= t.early_growth_rays:
+    if n_rays <= t.early_growth_rays and not fits_depth:
         return cfg
     return dataclasses.replace(cfg, train=dataclasses.replace(t, grow_at=EARLY_GROW_AT, iteration_knots=EARLY_ITERATION_KNOTS))
 
@@ -483,7 +483,8 @@ def fit(
     prior_seconds = time.perf_counter() - fit0
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg))
-    loop_cfg = epoch_capped(growth_schedule(cfg, len(data)), len(data))  # what the loop runs; checkpoints keep the user's cfg
+    fits_depth = data.depth is not None and cfg.train.depth_weight > 0
+    loop_cfg = epoch_capped(growth_schedule(cfg, len(data), fits_depth), len(data))  # what the loop runs; checkpoints keep the user's cfg
     compile_seconds = compile_kernels(capture, cfg)
     torch.manual_seed(cfg.train.seed)
     state = restore_state(resume_from, cfg, capture) if resume_from else initial_state(capture, cfg, from_prior)
