@@ -155,7 +155,7 @@ def main() -> None:
     p.add_argument("--drag-seconds", type=float, default=8.0)
     p.add_argument("--stops", type=int, default=5, help="how many times to stop the camera and time the full frame")
     args = p.parse_args()
-    run = args.run or args.out / "lego_view_run"
+    run = (args.run or args.out / "lego_view_run").resolve()  # `voxfuse view` runs from the repository root
     fit = None
     if not (run / "checkpoint.pt").is_file():
         data = require(SHARED_DATA / "nerf_synthetic_lego_400")
