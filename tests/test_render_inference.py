@@ -6,6 +6,7 @@ rendered view against the training path's steps."""
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from voxfuse.camera import look_at_pose, view_rays
@@ -153,6 +154,7 @@ def test_deferred_shading_decodes_the_weight_averaged_features_once_per_ray():
     of ``F = sum w F(x) / sum w``, composited as ``(sum w) c + (1 - sum w) c_bg``; against an
     explicit loop over the rays. Depth and opacity are those of the per-sample render."""
     from voxfuse.encoders.positional import positional_encoding
+    from voxfuse.rendering.compositing import weights_from_alphas
     from voxfuse.rendering.interp import trilinear
 
     field = random_field()
@@ -164,8 +166,6 @@ def test_deferred_shading_decodes_the_weight_averaged_features_once_per_ray():
     torch.testing.assert_close(deferred.opacity, per_sample.opacity)
     torch.testing.assert_close(deferred.depth, per_sample.depth)
     samples, alpha = march_visible(rays, field.lo, field.hi, occ, field.step, field.density_grid(), 1e-3)
-    from voxfuse.rendering.compositing import weights_from_alphas
-
     w = weights_from_alphas(samples, alpha)
     feat = trilinear(field.features, field._coords(samples.positions)).detach()
     expected = bg.expand(len(rays), 3).clone()
@@ -197,3 +197,5 @@ def test_deferred_shading_equals_per_sample_shading_where_features_are_constant(
     deferred = render_chunked(field, rays, occ, bg, dataclasses.replace(settings, deferred=True))
     assert (per_sample.opacity > 0.9).sum() > 100
     torch.testing.assert_close(deferred.rgb, per_sample.rgb, rtol=1e-4, atol=2e-5)
+    with pytest.raises(ValueError, match="weight threshold"):  # every sample kept: no deferred path
+        render_chunked(field, rays, occ, bg, RenderSettings(weight_threshold=0.0, deferred=True))

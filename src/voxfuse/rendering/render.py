@@ -95,6 +95,8 @@ def render_chunked(
     """:func:`render_rays` without gradients, in chunks of rays to bound memory, reusing the
     sampler's opacities (see the module doc). ``background`` is one colour ``[3]`` or one per ray
     ``[n_rays, 3]``."""
+    if settings.deferred and settings.weight_threshold <= 0:
+        raise ValueError("deferred shading needs a weight threshold > 0 (its samples come from the visibility-aware marcher)")
     outs = []
     blocks = block_occupancy(occupancy) if blocks is None else blocks
     per_ray = background is not None and background.ndim == 2
