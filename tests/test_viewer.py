@@ -319,22 +319,40 @@ def test_cli_serves_the_viewer_on_loopback_until_ctrl_c(run_dir):
     assert "cameras not shown" not in err  # the capture's cameras were found and drawn
 
 
-def test_cameras_are_added_incrementally_and_thinned(scene):
+def test_cameras_are_drawn_as_one_line_object_and_thinned(scene):
     poses = np.stack([look_at_pose(np.array([np.cos(a), np.sin(a), 0.5]) * 3, np.zeros(3), np.array([0.0, 0.0, 1.0]))
                       for a in np.linspace(0, 2 * np.pi, 700)])
     intr = np.array([30.0, 30.0, 16.0, 16.0])
     with Viewer(scene, port=0) as viewer:
         viewer.set_cameras(intr, poses[:5], 32, 32)
-        kept = {k: viewer._frusta[k][0] for k in range(5)}
-        viewer.set_cameras(intr, poses[:8], 32, 32)  # a stream's keyframes grow: the first five stay
+        viewer.set_cameras(intr, poses[:8], 32, 32)  # a stream's keyframes grow
         assert viewer.camera_frames == list(range(8))
-        assert all(viewer._frusta[k][0] is handle for k, handle in kept.items())
+        assert viewer._frusta_lines.points.shape == (8 * 8, 2, 3)
         moved = poses[:8].copy()
         moved[2, 0, 3] += 0.5  # a refined pose is redrawn
         viewer.set_cameras(intr, moved, 32, 32)
-        assert viewer._frusta[2][0] is not kept[2] and viewer._frusta[1][0] is kept[1]
+        np.testing.assert_allclose(viewer._frusta[2][1][:4, 0], np.repeat(moved[None, 2, :3, 3], 4, 0))
+        viewer.set_cameras_visible(False)
+        assert not viewer._frusta_lines.visible and not viewer._trajectory.visible
         viewer.set_cameras(intr, poses, 32, 32)  # 700 cameras: every 3rd
         assert viewer.camera_frames == list(range(0, 700, 3))
+        assert not viewer._frusta_lines.visible  # a redraw keeps the toggle
+
+
+def test_frustum_segments_reach_the_image_corners_at_their_depth():
+    from voxfuse.camera import invert_pose, project, transform_points
+    from voxfuse.viewer.cameras import frustum_segments
+
+    pose = look_at_pose(np.array([1.0, -2.0, 0.5]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    intr = np.array([50.0, 45.0, 30.0, 22.0])
+    seg = frustum_segments(intr, pose, 40, 64, depth=0.3)
+    assert seg.shape == (8, 2, 3)
+    np.testing.assert_allclose(seg[:4, 0], np.repeat(pose[None, :3, 3], 4, 0))  # rays from the centre
+    uv, z = project(transform_points(invert_pose(pose), seg[:4, 1]), intr)
+    np.testing.assert_allclose(uv, [[0, 0], [64, 0], [64, 40], [0, 40]], atol=1e-9)
+    np.testing.assert_allclose(z, 0.3)
+    np.testing.assert_allclose(seg[4:, 0], seg[:4, 1])  # the rectangle joins the corners in turn
+    np.testing.assert_allclose(seg[4:, 1], np.roll(seg[:4, 1], -1, 0))
 
 
 # the browser ----------------------------------------------------------------------------------

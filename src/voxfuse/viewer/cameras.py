@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 import viser.transforms as vtf
 
+from ..camera import transform_points, unproject
+
 
 def frame_size(aspect: float, long_side: int) -> tuple[int, int]:
     """Image ``(height, width)`` with the canvas' aspect and ``long_side`` pixels on its longer side.
@@ -65,3 +67,14 @@ def up_direction(world_from_cam: np.ndarray) -> np.ndarray:
     up = -np.asarray(world_from_cam, np.float64)[:, :3, 1].mean(0)
     norm = np.linalg.norm(up)
     return up / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
+
+
+def frustum_segments(intrinsics, world_from_cam, height: int, width: int, depth: float) -> np.ndarray:
+    """World line segments ``[8, 2, 3]`` of a camera's frustum: centre to the four image corners
+    unprojected at z-depth ``depth`` (``X = z K^-1 [u, v, 1]^T``, OpenCV axes), then the rectangle
+    they span. Many cameras' segments go to the browser as one line object (one draw call, where
+    one frustum object per camera was measured to slow a software-rendering browser)."""
+    uv = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
+    corners = transform_points(world_from_cam, unproject(uv, np.full(4, float(depth)), intrinsics))
+    centre = np.repeat(np.asarray(world_from_cam, np.float64)[None, :3, 3], 4, 0)
+    return np.concatenate([np.stack([centre, corners], 1), np.stack([corners, np.roll(corners, -1, 0)], 1)])

@@ -38,7 +38,7 @@ import viser
 
 from ..errors import VoxfuseError
 from ..runs import FittedScene
-from .cameras import opencv_camera, up_direction, vertical_fov, viser_pose
+from .cameras import frustum_segments, opencv_camera, up_direction, vertical_fov
 from .network import LOCAL_HOST, check_host, check_port_free
 from .resolution import MovingResolution
 from .shading import MODES, depth_range, shade
@@ -142,7 +142,8 @@ class Viewer:
         self._cond = threading.Condition()
         self._closed = False
         self._status_at = 0.0
-        self._frusta: dict[int, tuple] = {}  # frame index -> (frustum handle, world_from_cam)
+        self._frusta: dict[int, tuple] = {}  # frame index -> (world_from_cam, its frustum's segments [8, 2, 3])
+        self._frusta_lines = None  # all frusta as one line object
         self._trajectory = None
         self._frustum_scale: float | None = None
         self._cameras_lock = threading.Lock()  # set_cameras may come from a stream's thread, the toggle from viser's
@@ -187,10 +188,11 @@ class Viewer:
         self._curves_note.visible = False
 
     def set_cameras(self, intrinsics, world_from_cam, height: int, width: int) -> None:
-        """Draw cameras as frusta (every ``ceil(n / MAX_FRUSTA)``-th one) and their positions, in
-        order, as a polyline. Calls with a growing set (a stream's keyframes) only add what is new.
-        The first call also makes the cameras' mean up the scene's up and opens new browsers at the
-        first camera."""
+        """Draw cameras as frusta (every ``ceil(n / MAX_FRUSTA)``-th one, all in one line object:
+        :func:`~voxfuse.viewer.cameras.frustum_segments`) and their positions, in order, as a
+        polyline. Each call replaces what the last drew (a stream's growing keyframes, refined
+        poses). The first call also makes the cameras' mean up the scene's up and opens new
+        browsers at the first camera."""
         intrinsics = np.asarray(intrinsics, np.float64).reshape(-1, 4)
         poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
         if len(poses) == 0:
@@ -210,20 +212,13 @@ class Viewer:
         visible = self._cameras_input.value
         scene = self._server.scene
         wanted = range(0, len(poses), -(-len(poses) // MAX_FRUSTA))
-        for k in list(self._frusta):
-            handle, pose = self._frusta[k]
-            if k not in wanted or not np.allclose(pose, poses[k]):
-                handle.remove()
-                del self._frusta[k]
-        for k in wanted:
-            if k in self._frusta:
-                continue
-            wxyz, pos = viser_pose(poses[k])
-            handle = scene.add_camera_frustum(
-                f"/cameras/frame_{k:05d}", fov=vertical_fov(intrinsics[k], height), aspect=width / height,
-                scale=self._frustum_scale, thickness=1.5, thickness_units="screen", color=(40, 90, 200),
-                wxyz=wxyz, position=pos, visible=visible)
-            self._frusta[k] = (handle, poses[k].copy())
+        self._frusta = {k: (poses[k].copy(), frustum_segments(intrinsics[k], poses[k], height, width, self._frustum_scale))
+                        for k in wanted}
+        if self._frusta_lines is not None:
+            self._frusta_lines.remove()
+        segments = np.concatenate([seg for _, seg in self._frusta.values()])
+        self._frusta_lines = scene.add_line_segments("/cameras/frusta", segments, (40, 90, 200), thickness=1.5,
+                                                     thickness_units="screen", visible=visible)
         if self._trajectory is not None:
             self._trajectory.remove()
             self._trajectory = None
@@ -266,7 +261,7 @@ class Viewer:
     def set_cameras_visible(self, visible: bool) -> None:
         """Show or hide the capture's frusta and trajectory."""
         with self._cameras_lock:
-            handles = [h for h, _ in self._frusta.values()] + ([self._trajectory] if self._trajectory is not None else [])
+            handles = [h for h in (self._frusta_lines, self._trajectory) if h is not None]
             for handle in handles:
                 handle.visible = bool(visible)
         if self._cameras_input.value != visible:
