@@ -35,7 +35,7 @@ from voxfuse.training import trainer
 from voxfuse.training.checkpoint import save_checkpoint
 from voxfuse.training.config import preset
 from voxfuse.viewer import Viewer
-from voxfuse.viewer.cameras import frame_size, opencv_camera, up_direction, vertical_fov, viser_pose
+from voxfuse.viewer.cameras import frame_size, opencv_camera, up_direction, vertical_fov
 from voxfuse.viewer.network import check_host, check_port_free, is_loopback
 from voxfuse.viewer.resolution import MovingResolution
 from voxfuse.viewer.server import _View, pick_frame, render_in_bands
@@ -120,7 +120,9 @@ def test_frame_size_keeps_the_aspect_and_the_long_side():
 
 def test_viser_camera_to_opencv_round_trip_and_projection():
     pose = look_at_pose(np.array([2.0, -1.0, 1.5]), np.array([0.0, 0.2, 0.3]), np.array([0.0, 0.0, 1.0]))
-    wxyz, position = viser_pose(pose)
+    import viser.transforms as vtf
+
+    wxyz, position = vtf.SO3.from_matrix(pose[:3, :3]).wxyz, pose[:3, 3]  # viser's camera: the same frame
     fov, aspect = np.radians(60.0), 4 / 3
     intr, world_from_cam, h, w = opencv_camera(position, wxyz, fov, aspect, 400)
     np.testing.assert_allclose(world_from_cam, pose, atol=1e-12)
@@ -331,7 +333,7 @@ def test_cameras_are_drawn_as_one_line_object_and_thinned(scene):
         moved = poses[:8].copy()
         moved[2, 0, 3] += 0.5  # a refined pose is redrawn
         viewer.set_cameras(intr, moved, 32, 32)
-        np.testing.assert_allclose(viewer._frusta[2][1][:4, 0], np.repeat(moved[None, 2, :3, 3], 4, 0))
+        np.testing.assert_allclose(viewer._frusta[2][:4, 0], np.repeat(moved[None, 2, :3, 3], 4, 0))
         viewer.set_cameras_visible(False)
         assert not viewer._frusta_lines.visible and not viewer._trajectory.visible
         viewer.set_cameras(intr, poses, 32, 32)  # 700 cameras: every 3rd

@@ -1,4 +1,4 @@
-"""The browser's camera as an OpenCV camera, and the reverse for setting it.
+"""The browser's camera as an OpenCV camera, and the training cameras' frusta as line segments.
 
 viser reports a client's camera as ``position``, ``wxyz``, ``fov`` and ``aspect``. Its own
 documentation (``viser/_viser.py``, ``CameraHandle.wxyz``: "the R in ``P_world = [R | t] p_camera``",
@@ -46,12 +46,6 @@ def opencv_camera(position, wxyz, fov: float, aspect: float, long_side: int):
     world_from_cam[:3, :3] = vtf.SO3(np.asarray(wxyz, np.float64)).as_matrix()
     world_from_cam[:3, 3] = np.asarray(position, np.float64)
     return intrinsics, world_from_cam, height, width
-
-
-def viser_pose(world_from_cam) -> tuple[np.ndarray, np.ndarray]:
-    """An OpenCV ``world_from_cam`` -> viser ``(wxyz, position)`` (the same frame, see module doc)."""
-    pose = np.asarray(world_from_cam, np.float64)
-    return vtf.SO3.from_matrix(pose[:3, :3]).wxyz, pose[:3, 3].copy()
 
 
 def vertical_fov(intrinsics, height: int) -> float:

@@ -142,7 +142,7 @@ class Viewer:
         self._cond = threading.Condition()
         self._closed = False
         self._status_at = 0.0
-        self._frusta: dict[int, tuple] = {}  # frame index -> (world_from_cam, its frustum's segments [8, 2, 3])
+        self._frusta: dict[int, np.ndarray] = {}  # frame index -> its frustum's segments [8, 2, 3]
         self._frusta_lines = None  # all frusta as one line object
         self._trajectory = None
         self._frustum_scale: float | None = None
@@ -212,11 +212,10 @@ class Viewer:
         visible = self._cameras_input.value
         scene = self._server.scene
         wanted = range(0, len(poses), -(-len(poses) // MAX_FRUSTA))
-        self._frusta = {k: (poses[k].copy(), frustum_segments(intrinsics[k], poses[k], height, width, self._frustum_scale))
-                        for k in wanted}
+        self._frusta = {k: frustum_segments(intrinsics[k], poses[k], height, width, self._frustum_scale) for k in wanted}
         if self._frusta_lines is not None:
             self._frusta_lines.remove()
-        segments = np.concatenate([seg for _, seg in self._frusta.values()])
+        segments = np.concatenate(list(self._frusta.values()))
         self._frusta_lines = scene.add_line_segments("/cameras/frusta", segments, (40, 90, 200), thickness=1.5,
                                                      thickness_units="screen", visible=visible)
         if self._trajectory is not None:
