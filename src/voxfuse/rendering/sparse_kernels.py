@@ -17,7 +17,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .kernels import _after_empty_block, _cell_weights, _corner, _ray_box, _softplus
+from .kernels import _after_empty_block, _cell_weights, _corner, _ray_setup, _softplus
 
 _JIT = dict(cache=True, nogil=True)
 
@@ -142,18 +142,15 @@ def _density_at(links, raw, u, v, w, shift, inv_unit):
     return _softplus(val + shift) * inv_unit
 
 
-@nb.njit(**_JIT)
+@nb.njit(inline="always")
 def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far,
                        links, raw, glo, gvox, shift, unit, threshold, out_t, out_alpha):
     """:func:`voxfuse.rendering.kernels._march_visible_one` with the density read through ``links``
     (the same lattice, skipping, thresholds and stopping rule)."""
-    ox, oy, oz = np.float64(origins[r, 0]), np.float64(origins[r, 1]), np.float64(origins[r, 2])
-    dx, dy, dz = np.float64(dirs[r, 0]), np.float64(dirs[r, 1]), np.float64(dirs[r, 2])
-    t0, t1 = _ray_box(ox, oy, oz, dx, dy, dz, lo, hi)
-    t0 = max(t0, near)
-    t1 = min(t1, far)
+    ox, oy, oz, ix, iy, iz, t0, t1 = _ray_setup(origins, dirs, r, lo, hi, near, far)
     if t1 <= t0:
         return 0
+    dx, dy, dz = np.float64(dirs[r, 0]), np.float64(dirs[r, 1]), np.float64(dirs[r, 2])
     gx, gy, gz = occ.shape
     ax, ay, az = (ox - lo[0]) / cell[0], (oy - lo[1]) / cell[1], (oz - lo[2]) / cell[2]
     bx, by, bz = dx / cell[0], dy / cell[1], dz / cell[2]
@@ -172,14 +169,14 @@ def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, c
             cj = min(max(int(ay + t * by), 0), gy - 1)
             ck = min(max(int(az + t * bz), 0), gz - 1)
             if not blocks[ci >> bshift, cj >> bshift, ck >> bshift]:
-                m = _after_empty_block(m, ox, oy, oz, dx, dy, dz, lo, cell, ci, cj, ck, bshift, near, step, offsets[r])
+                m = _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, near, step, offsets[r])
                 continue
             if occ[ci, cj, ck]:
                 sigma = _density_at(links, raw, a2x + t * b2x, a2y + t * b2y, a2z + t * b2z, shift, inv_unit)
                 alpha = 1.0 - np.exp(-sigma * step)
                 if trans * alpha >= threshold:
-                    out_t[count] = t
-                    out_alpha[count] = alpha
+                    out_t[r, count] = t
+                    out_alpha[r, count] = alpha
                     count += 1
                 trans *= 1.0 - alpha
         m += 1
@@ -192,7 +189,7 @@ def march_visible(origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, ste
     """The sparse :func:`voxfuse.rendering.kernels.march_visible` (``raw`` ``[N + 1]`` rows)."""
     for r in nb.prange(origins.shape[0]):
         counts[r] = _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far,
-                                       links, raw, glo, gvox, shift, unit, threshold, buffer_t[r], buffer_alpha[r])
+                                       links, raw, glo, gvox, shift, unit, threshold, buffer_t, buffer_alpha)
 
 
 @nb.njit(parallel=True, **_JIT)
