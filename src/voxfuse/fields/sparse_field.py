@@ -128,6 +128,10 @@ class SparseVoxelField(VoxelField):
         sparse_kernels.trilinear_linear_relu(self.links, self.features.detach().numpy(), coords, weight_t, bias,
                                              row_term, rows, out, first3)
 
+    def _deferred_sums(self, rows, origins, dirs, feat, opacity, depth) -> None:
+        sparse_kernels.deferred_sums(rows.t, rows.alpha, rows.counts, origins, dirs, self.links,
+                                     self.features.detach().numpy(), self.lo, self.voxel_size, feat, opacity, depth)
+
     def density_grid(self) -> DensityGrid:
         return DensityGrid(self.density.numpy()[:, 0], self.lo, self.voxel_size, self.shift, self.density_unit, self.links)
 

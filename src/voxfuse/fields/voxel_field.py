@@ -192,30 +192,33 @@ class VoxelField:
         feat = self._lookup(self.features, self._coords(positions), sink)
         return torch.sigmoid(feat[:, :3] + self.mlp(feat, dir_enc, ray_ids))
 
-    def deferred_rgb(self, samples, weights: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
-        """One colour per ray ``[n_rays, 3]`` decoded from its weight-averaged features (deferred
-        shading, as SNeRG does for its view-dependent term): ``F_r = sum_i w_i F(x_i) / sum_i w_i``
-        over the ray's samples, ``c_r = sigmoid(F_r[:3] + MLP(F_r, gamma(d_r)))``. Equal to the
-        composite of :meth:`rgb` where a ray's features do not change along it (one surface); a
-        ray without weight gets ``sigmoid(0)``. No gradients. ``samples``: the packed samples
-        (positions, ray ids, ``n_rays``) the weights ``[n_samples]`` belong to."""
-        with torch.no_grad():
-            feat = self._lookup(self.features, self._coords(samples.positions), None)
-            ids = samples.ray_ids
-            total = torch.zeros(samples.n_rays, dtype=weights.dtype).index_add_(0, ids, weights)
-            mean = torch.zeros(samples.n_rays, feat.shape[1], dtype=feat.dtype).index_add_(0, ids, weights[:, None] * feat)
-            mean /= total.clamp_min(1e-12)[:, None]
-            rgb = torch.full((samples.n_rays, 3), 0.5, dtype=feat.dtype)
-            hit = (total > 0).nonzero()[:, 0]
-            if not len(hit):
-                return rgb
-            f = mean[hit]
-            if not self.use_decoder:
-                rgb[hit] = torch.sigmoid(f[:, :3])
-            else:
-                dir_enc = positional_encoding(ray_dirs[hit], self.cfg.dir_freqs)
-                rgb[hit] = torch.sigmoid(f[:, :3] + self.mlp(f, dir_enc, torch.arange(len(hit))))
-            return rgb
+    def deferred_shading(self, rays, rows) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Deferred shading (SNeRG's deferred view-dependent term) of ``rays`` from the marcher's
+        rows (:class:`~voxfuse.rendering.sampling.MarchRows`): per ray the weight-averaged features
+        ``F_r = sum_i w_i F(x_i) / sum_i w_i`` over its kept samples, decoded once,
+        ``c_r = sigmoid(F_r[:3] + MLP(F_r, gamma(d_r)))`` (``sigmoid(0)`` for a ray without weight).
+        Equal to the composite of :meth:`rgb` where a ray's features do not change along it (one
+        surface). Returns colour ``[n, 3]``, opacity ``sum w`` and depth ``sum w t`` ``[n]``; no gradients."""
+        n, nc = len(rays), self.cfg.n_features
+        feat, opacity, depth = np.empty((n, nc), np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+        self._deferred_sums(rows, np.ascontiguousarray(rays.origins.numpy(), dtype=np.float32),
+                            np.ascontiguousarray(rays.dirs.numpy(), dtype=np.float32), feat, opacity, depth)
+        feat, opacity = torch.from_numpy(feat), torch.from_numpy(opacity)
+        rgb = torch.full((n, 3), 0.5)
+        hit = (opacity > 0).nonzero()[:, 0]
+        if len(hit):
+            f = feat[hit]
+            with torch.no_grad():
+                if not self.use_decoder:
+                    rgb[hit] = torch.sigmoid(f[:, :3])
+                else:
+                    rgb[hit] = torch.sigmoid(f[:, :3] + self.mlp(f, positional_encoding(rays.dirs[hit], self.cfg.dir_freqs)))
+        return rgb, opacity, torch.from_numpy(depth)
+
+    def _deferred_sums(self, rows, origins, dirs, feat, opacity, depth) -> None:
+        """:func:`~voxfuse.rendering.kernels.deferred_sums` on the feature grid."""
+        kernels.deferred_sums(rows.t, rows.alpha, rows.counts, origins, dirs, self.features.detach().numpy(),
+                              self.lo, self.voxel_size, feat, opacity, depth)
 
     def _rgb_no_grad(self, positions: torch.Tensor, dir_enc: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
         """:meth:`rgb` without gradients: the feature lookup and the decoder's first layer in one
@@ -298,10 +301,13 @@ class ColorDecoder(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, feat: torch.Tensor, ray_dir_enc: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
+    def forward(self, feat: torch.Tensor, ray_dir_enc: torch.Tensor, ray_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Sample ``i`` is seen along ray ``ray_ids[i]``; without ``ray_ids`` sample ``i`` along ray ``i``."""
         inplace = not torch.is_grad_enabled()
-        h = torch.relu_(self.feature_in(feat).add_(self.dir_in(ray_dir_enc).index_select(0, ray_ids))) if inplace else torch.relu(
-            self.feature_in(feat) + self.dir_in(ray_dir_enc).index_select(0, ray_ids))
+        dir_term = self.dir_in(ray_dir_enc)
+        if ray_ids is not None:
+            dir_term = dir_term.index_select(0, ray_ids)
+        h = torch.relu_(self.feature_in(feat).add_(dir_term)) if inplace else torch.relu(self.feature_in(feat) + dir_term)
         return self.tail(h)
 
     def tail(self, h: torch.Tensor) -> torch.Tensor:

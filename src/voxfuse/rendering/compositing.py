@@ -67,19 +67,6 @@ def accumulate(samples: Samples, w: torch.Tensor, rgb: torch.Tensor, background:
     return RenderOutput(rgb=color, depth=depth, opacity=opacity, weights=w, samples=samples)
 
 
-def accumulate_deferred(samples: Samples, w: torch.Tensor, ray_rgb: torch.Tensor,
-                        background: torch.Tensor | None = None) -> RenderOutput:
-    """:func:`accumulate` with one colour per ray ``ray_rgb [n_rays, 3]`` (deferred shading):
-    colour ``(sum w) c_ray (+ (1 - sum w) c_bg)``; depth and opacity as there."""
-    n = samples.n_rays
-    opacity = torch.zeros(n, dtype=w.dtype).index_add(0, samples.ray_ids, w)
-    depth = torch.zeros(n, dtype=w.dtype).index_add(0, samples.ray_ids, w * samples.t)
-    color = opacity[:, None] * ray_rgb
-    if background is not None:
-        color = color + (1.0 - opacity)[:, None] * background
-    return RenderOutput(rgb=color, depth=depth, opacity=opacity, weights=w, samples=samples)
-
-
 def composite_reference(samples: Samples, sigma, rgb, background=None) -> RenderOutput:
     """One ray at a time, with an explicit running transmittance (the obvious version)."""
     n = samples.n_rays

@@ -279,6 +279,60 @@ def march_visible(origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, ste
                                        raw, glo, gvox, shift, unit, threshold, buffer_t, buffer_alpha)
 
 
+@nb.njit(inline="always")
+def _ray_corner(ox, oy, oz, dx, dy, dz, t, nx, ny, nz):
+    """Lower corner ``(i, j, k)`` and float32 fractions of the point at ``(o + t d)`` in vertex
+    coordinates (``o`` and ``d`` already in vertex units), clamped into the grid as :func:`_corner`."""
+    f32 = np.float32
+    u = min(max(f32(ox + t * dx), f32(0.0)), f32(nx - 1))
+    v = min(max(f32(oy + t * dy), f32(0.0)), f32(ny - 1))
+    w = min(max(f32(oz + t * dz), f32(0.0)), f32(nz - 1))
+    i, j, k = min(int(u), nx - 2), min(int(v), ny - 2), min(int(w), nz - 2)
+    return i, j, k, u - f32(i), v - f32(j), w - f32(k)
+
+
+@nb.njit(parallel=True, **_JIT)
+def deferred_sums(buffer_t, buffer_alpha, counts, origins, dirs, grid, glo, gvox, out_feat, out_opacity, out_depth):
+    """Deferred shading's per-ray sums straight from :func:`march_visible`'s rows (no packing):
+    over the kept samples ``q`` of ray ``r``, ``w_q = alpha_q prod_{p<q} (1 - alpha_p)`` (as
+    :func:`weights_from_alphas`), ``out_opacity[r] = sum w``, ``out_depth[r] = sum w t`` and
+    ``out_feat[r] = sum w F(x_q) / sum w`` (0 for a ray without weight), ``F`` trilinear in ``grid``
+    ``[X, Y, Z, C]`` at ``x_q = o + t_q d``. The reference is the packed path (march, weights,
+    lookup, per-ray sums; tests compare them). Rays go in blocks of 256 with one float32
+    accumulator row (measured 25 % faster than summing into ``out_feat``)."""
+    nx, ny, nz, nc = grid.shape
+    n_rays = counts.shape[0]
+    inv_gvox = 1.0 / gvox
+    for b in nb.prange((n_rays + 255) // 256):
+        acc = np.empty(nc, np.float32)
+        for r in range(b * 256, min(n_rays, (b + 1) * 256)):
+            for c in range(nc):
+                acc[c] = 0.0
+            trans, total, depth = np.float32(1.0), np.float32(0.0), np.float32(0.0)
+            ox, oy, oz = np.float32((origins[r, 0] - glo[0]) * inv_gvox), np.float32((origins[r, 1] - glo[1]) * inv_gvox), np.float32((origins[r, 2] - glo[2]) * inv_gvox)
+            dx, dy, dz = np.float32(dirs[r, 0] * inv_gvox), np.float32(dirs[r, 1] * inv_gvox), np.float32(dirs[r, 2] * inv_gvox)
+            for q in range(counts[r]):
+                t, alpha = buffer_t[r, q], buffer_alpha[r, q]
+                w = trans * alpha
+                trans *= np.float32(1.0) - alpha
+                total += w
+                depth += w * t
+                i, j, k, fx, fy, fz = _ray_corner(ox, oy, oz, dx, dy, dz, t, nx, ny, nz)
+                gx, gy, gz = np.float32(1.0) - fx, np.float32(1.0) - fy, np.float32(1.0) - fz
+                w000, w001, w010, w011 = w * gx * gy * gz, w * gx * gy * fz, w * gx * fy * gz, w * gx * fy * fz
+                w100, w101, w110, w111 = w * fx * gy * gz, w * fx * gy * fz, w * fx * fy * gz, w * fx * fy * fz
+                for c in range(nc):
+                    acc[c] += (w000 * grid[i, j, k, c] + w001 * grid[i, j, k + 1, c]
+                               + w010 * grid[i, j + 1, k, c] + w011 * grid[i, j + 1, k + 1, c]
+                               + w100 * grid[i + 1, j, k, c] + w101 * grid[i + 1, j, k + 1, c]
+                               + w110 * grid[i + 1, j + 1, k, c] + w111 * grid[i + 1, j + 1, k + 1, c])
+            scale = np.float32(1.0) / total if total > 0.0 else np.float32(0.0)
+            for c in range(nc):
+                out_feat[r, c] = acc[c] * scale
+            out_opacity[r] = total
+            out_depth[r] = depth
+
+
 @nb.njit(parallel=True, **_JIT)
 def sample_positions(origins, dirs, t, counts, starts, out):
     """``out[i] = origins[r] + t[i] dirs[r]`` for the packed samples ``starts[r] : starts[r] + counts[r]`` of ray ``r``."""

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 from ..types import Rays, RenderOutput
-from .compositing import accumulate, accumulate_deferred, composite, weights_from_alphas
-from .sampling import DensityGrid, block_occupancy, march_rays, march_visible
+from .compositing import accumulate, composite, weights_from_alphas
+from .sampling import DensityGrid, MarchRows, block_occupancy, march_rays, march_visible, march_visible_rows
 
 
 class RadianceField(Protocol):
@@ -41,7 +41,7 @@ class RadianceField(Protocol):
 
     def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor: ...
 
-    def deferred_rgb(self, samples, weights: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor: ...
+    def deferred_shading(self, rays: Rays, rows: MarchRows) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
 
 
 @dataclass
@@ -50,8 +50,9 @@ class RenderSettings:
     ``step_scale``: sample spacing in units of the field's own step (1 = as trained; the viewer's
     moving frames take 3: a third of the samples, the same quadrature ``alpha = 1 - exp(-sigma step)``);
     ``deferred``: decode colour once per ray from its weight-averaged features instead of once per
-    sample (:meth:`~voxfuse.fields.voxel_field.VoxelField.deferred_rgb`; rendering without gradients
-    and with a weight threshold only: the viewer's moving frames)."""
+    sample (:meth:`~voxfuse.fields.voxel_field.VoxelField.deferred_shading`, summed per ray straight
+    from the marcher's rows, so the output has no per-sample weights; rendering without gradients and
+    with a weight threshold only: the viewer's moving frames)."""
 
     near: float = 0.0
     far: float = 1e10
@@ -104,15 +105,14 @@ def render_chunked(
         for s in range(0, len(rays), chunk):
             part = rays[s : s + chunk]
             bg = background[s : s + chunk] if per_ray else background
-            if settings.weight_threshold > 0:
-                samples, alpha = march_visible(part, field.lo, field.hi, occupancy, field.step * settings.step_scale,
-                                               field.density_grid(), settings.weight_threshold, settings.near,
-                                               settings.far, blocks=blocks)
+            march = (part, field.lo, field.hi, occupancy, field.step * settings.step_scale, field.density_grid(),
+                     settings.weight_threshold, settings.near, settings.far)
+            if settings.deferred:
+                outs.append(_deferred(field, part, march_visible_rows(*march, blocks=blocks), bg))
+            elif settings.weight_threshold > 0:
+                samples, alpha = march_visible(*march, blocks=blocks)
                 w = weights_from_alphas(samples, alpha)
-                if settings.deferred:
-                    outs.append(accumulate_deferred(samples, w, field.deferred_rgb(samples, w, part.dirs), bg))
-                else:
-                    outs.append(accumulate(samples, w, field.rgb(samples.positions, part.dirs, samples.ray_ids), bg))
+                outs.append(accumulate(samples, w, field.rgb(samples.positions, part.dirs, samples.ray_ids), bg))
             else:
                 outs.append(render_rays(field, part, occupancy, bg, settings, blocks=blocks))
     return RenderOutput(
@@ -121,3 +121,12 @@ def render_chunked(
         opacity=torch.cat([o.opacity for o in outs]),
         weights=torch.cat([o.weights for o in outs]),
     )
+
+
+def _deferred(field: RadianceField, rays: Rays, rows: MarchRows, background: torch.Tensor | None) -> RenderOutput:
+    """Composite of deferred shading: ``(sum w) c_ray + (1 - sum w) c_bg``; no per-sample weights."""
+    rgb, opacity, depth = field.deferred_shading(rays, rows)
+    rgb = opacity[:, None] * rgb
+    if background is not None:
+        rgb = rgb + (1.0 - opacity)[:, None] * background
+    return RenderOutput(rgb=rgb, depth=depth, opacity=opacity, weights=torch.zeros(0))

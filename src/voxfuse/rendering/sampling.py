@@ -94,6 +94,46 @@ def march_rays(
     return _packed(rays, t, counts, starts, step)
 
 
+@dataclass
+class MarchRows:
+    """What :func:`march_visible_rows` keeps per ray before packing: ray ``r``'s kept samples are
+    ``t[r, :counts[r]]`` with opacities ``alpha[r, :counts[r]]`` (float32 scratch rows, valid until
+    the next march on this thread)."""
+
+    t: np.ndarray
+    alpha: np.ndarray
+    counts: np.ndarray
+
+
+def march_visible_rows(
+    rays: Rays,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    occupancy: np.ndarray,
+    step: float,
+    density: DensityGrid,
+    weight_threshold: float,
+    near: float = 0.0,
+    far: float = 1e10,
+    offsets: np.ndarray | None = None,
+    blocks: np.ndarray | None = None,
+) -> MarchRows:
+    """:func:`march_visible` without the packing (for deferred shading, which sums per ray)."""
+    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks)
+    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    max_per_ray = int(np.ceil(np.linalg.norm(extent) / step)) + 2
+    rows = MarchRows(scratch.get("march_t", (len(rays), max_per_ray)), scratch.get("march_alpha", (len(rays), max_per_ray)),
+                     np.empty(len(rays), np.int64))
+    tail = (np.ascontiguousarray(density.raw, dtype=np.float32), np.asarray(density.lo, np.float64),
+            float(density.voxel_size), float(density.shift), float(density.unit), float(weight_threshold),
+            rows.t, rows.alpha, rows.counts)
+    if density.links is None:
+        kernels.march_visible(*args, *tail)
+    else:
+        sparse_kernels.march_visible(*args, density.links, *tail)
+    return rows
+
+
 def march_visible(
     rays: Rays,
     lo: np.ndarray,
@@ -112,26 +152,14 @@ def march_visible(
     kernel; equals :func:`march_rays` followed by :func:`~voxfuse.rendering.compositing.composite_weights`
     and a weight mask, up to rounding at the threshold). Returns the samples and their opacities
     ``alpha_i = 1 - exp(-sigma_i step)`` (float32)."""
-    args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks)
-    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
-    max_per_ray = int(np.ceil(np.linalg.norm(extent) / step)) + 2
-    buffer_t = scratch.get("march_t", (len(rays), max_per_ray))
-    buffer_alpha = scratch.get("march_alpha", (len(rays), max_per_ray))
-    counts = np.empty(len(rays), np.int64)
-    tail = (np.ascontiguousarray(density.raw, dtype=np.float32), np.asarray(density.lo, np.float64),
-            float(density.voxel_size), float(density.shift), float(density.unit), float(weight_threshold),
-            buffer_t, buffer_alpha, counts)
-    if density.links is None:
-        kernels.march_visible(*args, *tail)
-    else:
-        sparse_kernels.march_visible(*args, density.links, *tail)
+    rows = march_visible_rows(rays, lo, hi, occupancy, step, density, weight_threshold, near, far, offsets, blocks)
     starts = np.zeros(len(rays), np.int64)
-    np.cumsum(counts[:-1], out=starts[1:])
-    t = np.empty(int(counts.sum()), np.float32)
+    np.cumsum(rows.counts[:-1], out=starts[1:])
+    t = np.empty(int(rows.counts.sum()), np.float32)
     alpha = np.empty_like(t)
-    kernels.pack_rows(buffer_t, counts, starts, t)
-    kernels.pack_rows(buffer_alpha, counts, starts, alpha)
-    return _packed(rays, t, counts, starts, step), torch.from_numpy(alpha)
+    kernels.pack_rows(rows.t, rows.counts, starts, t)
+    kernels.pack_rows(rows.alpha, rows.counts, starts, alpha)
+    return _packed(rays, t, rows.counts, starts, step), torch.from_numpy(alpha)
 
 
 def march_rays_reference(rays, lo, hi, occupancy, step, near=0.0, far=1e10, offsets=None) -> Samples:

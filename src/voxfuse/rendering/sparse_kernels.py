@@ -17,7 +17,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .kernels import _after_empty_block, _cell_weights, _corner, _ray_setup, _softplus
+from .kernels import _after_empty_block, _cell_weights, _corner, _ray_corner, _ray_setup, _softplus
 
 _JIT = dict(cache=True, nogil=True)
 
@@ -190,6 +190,44 @@ def march_visible(origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, ste
     for r in nb.prange(origins.shape[0]):
         counts[r] = _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far,
                                        links, raw, glo, gvox, shift, unit, threshold, buffer_t, buffer_alpha)
+
+
+@nb.njit(parallel=True, **_JIT)
+def deferred_sums(buffer_t, buffer_alpha, counts, origins, dirs, links, data, glo, gvox, out_feat, out_opacity, out_depth):
+    """The sparse :func:`voxfuse.rendering.kernels.deferred_sums` (features read as
+    ``data[links[vertex]]``, ``data`` ``[N + 1, C]`` rows)."""
+    nx, ny, nz = links.shape
+    nc = data.shape[1]
+    n_rays = counts.shape[0]
+    inv_gvox = 1.0 / gvox
+    for b in nb.prange((n_rays + 255) // 256):
+        acc = np.empty(nc, np.float32)
+        for r in range(b * 256, min(n_rays, (b + 1) * 256)):
+            for c in range(nc):
+                acc[c] = 0.0
+            trans, total, depth = np.float32(1.0), np.float32(0.0), np.float32(0.0)
+            ox, oy, oz = np.float32((origins[r, 0] - glo[0]) * inv_gvox), np.float32((origins[r, 1] - glo[1]) * inv_gvox), np.float32((origins[r, 2] - glo[2]) * inv_gvox)
+            dx, dy, dz = np.float32(dirs[r, 0] * inv_gvox), np.float32(dirs[r, 1] * inv_gvox), np.float32(dirs[r, 2] * inv_gvox)
+            for q in range(counts[r]):
+                t, alpha = buffer_t[r, q], buffer_alpha[r, q]
+                w = trans * alpha
+                trans *= np.float32(1.0) - alpha
+                total += w
+                depth += w * t
+                i, j, k, fx, fy, fz = _ray_corner(ox, oy, oz, dx, dy, dz, t, nx, ny, nz)
+                gx, gy, gz = np.float32(1.0) - fx, np.float32(1.0) - fy, np.float32(1.0) - fz
+                w000, w001, w010, w011 = w * gx * gy * gz, w * gx * gy * fz, w * gx * fy * gz, w * gx * fy * fz
+                w100, w101, w110, w111 = w * fx * gy * gz, w * fx * gy * fz, w * fx * fy * gz, w * fx * fy * fz
+                l000, l001, l010, l011 = links[i, j, k], links[i, j, k + 1], links[i, j + 1, k], links[i, j + 1, k + 1]
+                l100, l101, l110, l111 = links[i + 1, j, k], links[i + 1, j, k + 1], links[i + 1, j + 1, k], links[i + 1, j + 1, k + 1]
+                for c in range(nc):
+                    acc[c] += (w000 * data[l000, c] + w001 * data[l001, c] + w010 * data[l010, c] + w011 * data[l011, c]
+                               + w100 * data[l100, c] + w101 * data[l101, c] + w110 * data[l110, c] + w111 * data[l111, c])
+            scale = np.float32(1.0) / total if total > 0.0 else np.float32(0.0)
+            for c in range(nc):
+                out_feat[r, c] = acc[c] * scale
+            out_opacity[r] = total
+            out_depth[r] = depth
 
 
 @nb.njit(parallel=True, **_JIT)
