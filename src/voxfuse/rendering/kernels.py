@@ -299,7 +299,7 @@ def deferred_sums(buffer_t, buffer_alpha, counts, origins, dirs, grid, glo, gvox
     ``out_feat[r] = sum w F(x_q) / sum w`` (0 for a ray without weight), ``F`` trilinear in ``grid``
     ``[X, Y, Z, C]`` at ``x_q = o + t_q d``. The reference is the packed path (march, weights,
     lookup, per-ray sums; tests compare them). Rays go in blocks of 256 with one float32
-    accumulator row (measured 25 % faster than summing into ``out_feat``)."""
+    accumulator row (measured about 20 % faster than summing into ``out_feat``)."""
     nx, ny, nz, nc = grid.shape
     n_rays = counts.shape[0]
     inv_gvox = 1.0 / gvox
@@ -309,7 +309,10 @@ def deferred_sums(buffer_t, buffer_alpha, counts, origins, dirs, grid, glo, gvox
             for c in range(nc):
                 acc[c] = 0.0
             trans, total, depth = np.float32(1.0), np.float32(0.0), np.float32(0.0)
-            ox, oy, oz = np.float32((origins[r, 0] - glo[0]) * inv_gvox), np.float32((origins[r, 1] - glo[1]) * inv_gvox), np.float32((origins[r, 2] - glo[2]) * inv_gvox)
+            # the ray in vertex units: x = o + t d with o = (origin - glo) / gvox, d = dir / gvox
+            ox = np.float32((origins[r, 0] - glo[0]) * inv_gvox)
+            oy = np.float32((origins[r, 1] - glo[1]) * inv_gvox)
+            oz = np.float32((origins[r, 2] - glo[2]) * inv_gvox)
             dx, dy, dz = np.float32(dirs[r, 0] * inv_gvox), np.float32(dirs[r, 1] * inv_gvox), np.float32(dirs[r, 2] * inv_gvox)
             for q in range(counts[r]):
                 t, alpha = buffer_t[r, q], buffer_alpha[r, q]

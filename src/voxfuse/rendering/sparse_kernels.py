@@ -206,7 +206,10 @@ def deferred_sums(buffer_t, buffer_alpha, counts, origins, dirs, links, data, gl
             for c in range(nc):
                 acc[c] = 0.0
             trans, total, depth = np.float32(1.0), np.float32(0.0), np.float32(0.0)
-            ox, oy, oz = np.float32((origins[r, 0] - glo[0]) * inv_gvox), np.float32((origins[r, 1] - glo[1]) * inv_gvox), np.float32((origins[r, 2] - glo[2]) * inv_gvox)
+            # the ray in vertex units: x = o + t d with o = (origin - glo) / gvox, d = dir / gvox
+            ox = np.float32((origins[r, 0] - glo[0]) * inv_gvox)
+            oy = np.float32((origins[r, 1] - glo[1]) * inv_gvox)
+            oz = np.float32((origins[r, 2] - glo[2]) * inv_gvox)
             dx, dy, dz = np.float32(dirs[r, 0] * inv_gvox), np.float32(dirs[r, 1] * inv_gvox), np.float32(dirs[r, 2] * inv_gvox)
             for q in range(counts[r]):
                 t, alpha = buffer_t[r, q], buffer_alpha[r, q]
