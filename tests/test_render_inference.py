@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from voxfuse.camera import look_at_pose, view_rays
-from voxfuse.fields.voxel_field import GridConfig, VoxelField
+from voxfuse.fields.voxel_field import ColorDecoder, GridConfig, VoxelField, bfloat16_is_fast
 from voxfuse.rendering import kernels
 from voxfuse.rendering.interp import trilinear_reference
 from voxfuse.rendering.compositing import composite
@@ -32,6 +32,13 @@ def random_field(seed: int = 0, n_voxels: int = 30**3) -> VoxelField:
     return field
 
 
+@pytest.fixture
+def float32_decoder(monkeypatch):
+    """The decoder's later layers in float32 when rendering, so that the fast paths can be compared
+    with the training path to float32 rounding (bfloat16 has its own test)."""
+    monkeypatch.setattr(ColorDecoder, "inference_dtype", torch.float32)
+
+
 def test_fused_first_layer_matches_lookup_then_linear():
     gen = torch.Generator().manual_seed(1)
     grid = torch.randn(7, 5, 6, 12, generator=gen)
@@ -50,7 +57,7 @@ def test_fused_first_layer_matches_lookup_then_linear():
     torch.testing.assert_close(torch.from_numpy(first3), feat[:, :3], rtol=1e-5, atol=1e-6)
 
 
-def test_colour_without_gradients_matches_the_training_path():
+def test_colour_without_gradients_matches_the_training_path(float32_decoder):
     field = random_field()
     gen = torch.Generator().manual_seed(2)
     positions = torch.rand(800, 3, generator=gen) * 2 - 1
@@ -61,6 +68,27 @@ def test_colour_without_gradients_matches_the_training_path():
     reference = field.rgb(positions, dirs, ray_ids)  # grad enabled: lookup, then the decoder's forward
     assert reference.requires_grad and not fast.requires_grad
     torch.testing.assert_close(fast, reference.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_bfloat16_decoder_is_the_default_only_where_fast_and_stays_within_a_colour_step(monkeypatch):
+    """Rendering's later decoder layers in bfloat16 (the default on CPUs with bfloat16 dot products)
+    move colour by less than an 8-bit image's step (1/255) against float32; training is unchanged."""
+    assert ColorDecoder.inference_dtype == (torch.bfloat16 if bfloat16_is_fast() else torch.float32)
+    field = random_field()
+    gen = torch.Generator().manual_seed(4)
+    positions = torch.rand(3000, 3, generator=gen) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.randn(100, 3, generator=gen), dim=-1)
+    ray_ids = torch.randint(0, 100, (3000,), generator=gen)
+    rgb = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        monkeypatch.setattr(ColorDecoder, "inference_dtype", dtype)
+        with torch.no_grad():
+            rgb[dtype] = field.rgb(positions, dirs, ray_ids)
+    difference = (rgb[torch.bfloat16] - rgb[torch.float32]).abs()
+    assert rgb[torch.float32].std() > 0.1 and difference.max() > 0  # colours vary, and bfloat16 is used
+    assert difference.max() < 1.0 / 255, difference.max()
+    training = field.rgb(positions, dirs, ray_ids)  # with gradients: float32 whatever the setting
+    torch.testing.assert_close(training.detach(), rgb[torch.float32], rtol=1e-5, atol=1e-6)
 
 
 def test_weights_from_alphas_match_composite_weights():
@@ -76,7 +104,7 @@ def test_weights_from_alphas_match_composite_weights():
     torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-6)
 
 
-def test_rendered_view_matches_the_training_path():
+def test_rendered_view_matches_the_training_path(float32_decoder):
     """The no-gradient render (opacities from the sampler, fused decoder, numba weights) equals the
     training path's steps: density evaluated again on the kept samples, lookup and the decoder's
     forward in torch, :func:`composite`."""
@@ -184,7 +212,7 @@ def test_deferred_shading_decodes_the_weight_averaged_features_once_per_ray():
     assert (deferred.rgb - per_sample.rgb).abs().max() > 1e-3  # random features along rays: not the same image
 
 
-def test_deferred_shading_equals_per_sample_shading_where_features_are_constant():
+def test_deferred_shading_equals_per_sample_shading_where_features_are_constant(float32_decoder):
     """With one feature vector everywhere every sample has the same colour, so decoding the mean
     once per ray is exact."""
     field = random_field()

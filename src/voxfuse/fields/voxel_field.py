@@ -34,6 +34,15 @@ from ..rendering.scratch import scratch
 TAIL_CHUNK = 16384  # samples per piece of the decoder's later layers when rendering without gradients
 
 
+def bfloat16_is_fast() -> bool:
+    """Whether this CPU has bfloat16 dot products (AVX512-BF16 or AMX-BF16), with which oneDNN's
+    bfloat16 matrix products run at more than twice the float32 rate (measured on this project's
+    2-core AMD EPYC: a 64x64 layer over 879 k samples 26 ms against 71 ms). Elsewhere they are
+    emulated and slower than float32."""
+    caps = torch.cpu.get_capabilities() if hasattr(torch.cpu, "get_capabilities") else {}
+    return bool(caps.get("avx512_bf16") or caps.get("amx_bf16"))
+
+
 @dataclass
 class GridConfig:
     """Voxel grid and decoder sizes."""
@@ -222,7 +231,8 @@ class VoxelField:
 
     def _rgb_no_grad(self, positions: torch.Tensor, dir_enc: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
         """:meth:`rgb` without gradients: the feature lookup and the decoder's first layer in one
-        kernel (:func:`~voxfuse.rendering.kernels.trilinear_linear_relu`), then its other layers."""
+        kernel (:func:`~voxfuse.rendering.kernels.trilinear_linear_relu`), then its other layers
+        (:meth:`ColorDecoder.tail_inference`)."""
         n, first = len(positions), self.mlp.feature_in
         coords = np.ascontiguousarray(self._coords(positions).numpy(), dtype=np.float32)
         h = scratch.get("decoder_first_layer", (n, first.out_features))  # consumed here, never returned
@@ -233,7 +243,7 @@ class VoxelField:
         )
         h, rgb = torch.from_numpy(h), torch.from_numpy(base)
         for s in range(0, n, TAIL_CHUNK):  # cache-sized pieces: measured 1.3x faster than one piece
-            rgb[s : s + TAIL_CHUNK] = torch.sigmoid(rgb[s : s + TAIL_CHUNK] + self.mlp.tail(h[s : s + TAIL_CHUNK]))
+            rgb[s : s + TAIL_CHUNK] = torch.sigmoid(rgb[s : s + TAIL_CHUNK] + self.mlp.tail_inference(h[s : s + TAIL_CHUNK]))
         return rgb
 
     def _lookup_linear_relu(self, coords, weight_t, bias, row_term, rows, out, first3) -> None:
@@ -284,7 +294,13 @@ class ColorDecoder(nn.Module):
     The first layer is split as ``W [f, gamma(d)] = W_f f + W_d gamma(d)``: the direction term is
     computed once per ray and gathered per sample, the same result for much less work (a ray has
     tens of samples).
+
+    ``inference_dtype``: the precision of the later layers in :meth:`tail_inference` (full-quality
+    rendering without gradients); bfloat16 where :func:`bfloat16_is_fast`, else float32. Training
+    and its gradients are always float32.
     """
+
+    inference_dtype: torch.dtype = torch.bfloat16 if bfloat16_is_fast() else torch.float32
 
     def __init__(self, n_features: int, dir_size: int, width: int, layers: int, gen: torch.Generator):
         super().__init__()
@@ -316,6 +332,20 @@ class ColorDecoder(nn.Module):
         for lin in self.hidden:
             h = torch.relu_(lin(h)) if inplace else torch.relu(lin(h))
         return self.out(h)
+
+    def tail_inference(self, h: torch.Tensor) -> torch.Tensor:
+        """:meth:`tail` without gradients in ``inference_dtype``, returned as float32. In bfloat16
+        (8 significant bits, products summed in float32 by oneDNN) colour moves by less than an
+        8-bit image's step of 1/255: on lego's 180 s field at most 2.2e-3, 5e-5 on average, and
+        test PSNR 33.678 against 33.677 dB in float32."""
+        dtype = self.inference_dtype
+        if dtype == torch.float32:
+            return self.tail(h)
+        with torch.no_grad():
+            x = h.to(dtype)
+            for lin in self.hidden:
+                x = torch.relu_(nn.functional.linear(x, lin.weight.to(dtype), lin.bias.to(dtype)))
+            return nn.functional.linear(x, self.out.weight.to(dtype), self.out.bias.to(dtype)).float()
 
 
 def make_decoder(cfg: GridConfig, gen: torch.Generator) -> ColorDecoder:
