@@ -57,9 +57,10 @@ def test_visible_marching_matches_march_then_weight_mask(cells):
     density = DensityGrid(raw, LO, float(vox[0]), shift=-2.0 if cells == 8 else 1.0, unit=0.1 if cells == 8 else 0.02)
     occ = rng.random((8, 8, 8)) > 0.2 if cells == 8 else sparse_occupancy((cells,) * 3, 30, seed=9)
     if cells > 8:
-        from voxfuse.rendering.sampling import block_occupancy
+        from voxfuse.rendering.sampling import block_distances
 
-        assert 0.2 < block_occupancy(occ).mean() < 0.8
+        distances = block_distances(occ)
+        assert (distances == 0).any() and distances.max() >= 2  # occupied blocks, and empty ones crossed several at a time
     rays = random_rays(300, seed=4)
     offsets = rng.random(300)
     threshold = 1e-3
@@ -108,21 +109,55 @@ def test_block_occupancy_is_any_over_each_block():
     assert np.array_equal(out, expected)
 
 
-def test_empty_blocks_are_skipped_without_losing_samples():
-    """A grid large enough for empty 8^3 blocks: the skipping marcher keeps exactly the samples of
-    stepping through every lattice point (the reference), for many random rays and offsets."""
-    from voxfuse.rendering.sampling import block_occupancy
+def test_block_distances_are_chessboard_distances_to_the_nearest_occupied_block():
+    from voxfuse.rendering.sampling import block_distances, block_occupancy
+
+    occ = sparse_occupancy((150, 40, 90), 3, seed=11)
+    occupied = block_occupancy(occ)
+    out = block_distances(occ)
+    assert out.dtype == np.uint8 and out.shape == occupied.shape
+    full = np.argwhere(occupied)
+    for b in np.ndindex(occupied.shape):
+        assert out[b] == np.abs(full - np.array(b)).max(axis=1).min()
+    assert out.max() >= 3
+    assert np.all(block_distances(np.zeros((20, 20, 20), bool)) == 255)
+
+
+def occupied_core(shape, seed):
+    """A large grid, empty but for a half-filled box of cells in the middle: empty blocks up to
+    several blocks away from the nearest occupied one."""
+    occ = np.zeros(shape, bool)
+    core = tuple(slice(int(0.4 * n), int(0.6 * n)) for n in shape)
+    occ[core] = np.random.default_rng(seed).random(occ[core].shape) > 0.5
+    return occ
+
+
+@pytest.mark.parametrize("occupancy,farthest", [(lambda: sparse_occupancy((70, 50, 60), 40, seed=7), 1),
+                                                (lambda: occupied_core((170, 130, 150), seed=7), 4)])
+def test_empty_blocks_are_skipped_without_losing_samples(occupancy, farthest):
+    """Grids large enough for empty 16^3 blocks, near to and far from occupied ones: the skipping
+    marcher keeps exactly the samples of stepping through every lattice point (the reference), for
+    many random rays and offsets."""
+    from voxfuse.rendering.sampling import block_distances
 
     rays = random_rays(4000, seed=6)
-    occ = sparse_occupancy((70, 50, 60), 40, seed=7)
-    blocks = block_occupancy(occ)
-    assert 0.2 < blocks.mean() < 0.8  # empty and occupied blocks both crossed
+    occ = occupancy()
+    distances = block_distances(occ)
+    assert 0 < (distances == 0).mean() < 0.8 and distances.max() >= farthest  # empty and occupied blocks both crossed
     offsets = np.random.default_rng(8).random(4000)
     fast = march_rays(rays, LO, HI, occ, 0.011, 0.05, 100.0, offsets)
     ref = march_rays_reference(rays, LO, HI, occ, 0.011, 0.05, 100.0, offsets)
     assert len(ref) > 1000 and len(torch.unique(ref.ray_ids)) > 200
     assert torch.equal(fast.ray_ids, ref.ray_ids)
     torch.testing.assert_close(fast.t, ref.t)
+
+
+def test_marchers_refuse_an_occupancy_where_block_distances_belong():
+    from voxfuse.rendering.sampling import block_occupancy
+
+    occ = sparse_occupancy((40, 40, 40), 4, seed=2)
+    with pytest.raises(TypeError, match="block_distances"):
+        march_rays(random_rays(10), LO, HI, occ, 0.05, blocks=block_occupancy(occ))
 
 
 def lattice_index(samples, lattice, tol: float) -> np.ndarray:

@@ -13,7 +13,7 @@ from voxfuse.fields.voxel_field import GridConfig, VoxelField
 from voxfuse.rendering import kernels, sparse_kernels
 from voxfuse.rendering.interp import GradSink, densify, sparse_trilinear, trilinear, trilinear_reference
 from voxfuse.rendering.render import RenderSettings, render_chunked, render_rays
-from voxfuse.rendering.sampling import block_occupancy
+from voxfuse.rendering.sampling import block_distances
 from voxfuse.training.smoothness import smooth_touched
 from voxfuse.types import Rays
 
@@ -168,13 +168,13 @@ def test_sparse_field_renders_as_the_dense_field_with_the_same_values(keep):
     rays = some_rays()
     bg = torch.tensor([0.2, 0.4, 0.6])
     settings = RenderSettings(weight_threshold=1e-4)
-    a = render_chunked(dense, rays, occ, bg, settings, blocks=block_occupancy(occ))
-    b = render_chunked(sparse, rays, occ, bg, settings, blocks=block_occupancy(occ))
+    a = render_chunked(dense, rays, occ, bg, settings, blocks=block_distances(occ))
+    b = render_chunked(sparse, rays, occ, bg, settings, blocks=block_distances(occ))
     assert a.opacity.max() > 0.5  # the scene is not empty
     for x, y in ((a.rgb, b.rgb), (a.depth, b.depth), (a.opacity, b.opacity)):
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
     deferred = dataclasses.replace(settings, deferred=True)  # the viewer's moving frames
-    a, b = (render_chunked(f, rays, occ, bg, deferred, blocks=block_occupancy(occ)) for f in (dense, sparse))
+    a, b = (render_chunked(f, rays, occ, bg, deferred, blocks=block_distances(occ)) for f in (dense, sparse))
     torch.testing.assert_close(a.rgb, b.rgb, rtol=1e-4, atol=1e-4)
     # training path: the same loss gives the same gradients on the rows as on the dense vertices
     offsets = np.random.default_rng(3).random(len(rays))

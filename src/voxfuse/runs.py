@@ -20,7 +20,7 @@ from .errors import VoxfuseError
 from .fields.sparse_field import field_from_state
 from .fields.voxel_field import VoxelField
 from .rendering.render import RenderSettings, render_chunked
-from .rendering.sampling import block_occupancy
+from .rendering.sampling import block_distances
 from .io import load_capture
 from .types import Capture, Rays, RenderOutput
 from .training.checkpoint import load_checkpoint
@@ -94,9 +94,9 @@ class FittedScene:
     _blocks: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def blocks(self) -> np.ndarray:
-        """:func:`~voxfuse.rendering.sampling.block_occupancy` of the current ``occupancy``."""
+        """:func:`~voxfuse.rendering.sampling.block_distances` of the current ``occupancy``."""
         if self._blocks is None or self._blocks[0] is not self.occupancy:
-            self._blocks = (self.occupancy, block_occupancy(self.occupancy))
+            self._blocks = (self.occupancy, block_distances(self.occupancy))
         return self._blocks[1]
 
     def with_settings(self, settings: RenderSettings) -> "FittedScene":

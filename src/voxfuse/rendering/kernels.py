@@ -201,25 +201,28 @@ def _density_at(raw, u, v, w, shift, inv_unit):
 
 
 @nb.njit(inline="always")
-def _exit_along(o, inv, lo, cell, c, bshift):
+def _exit_along(o, inv, lo, cell, c, bshift, d):
     """Distance at which a ray (origin ``o``, ``inv = 1 / d`` along one axis) leaves, along that
-    axis, the block of ``2^bshift`` cells holding cell ``c``; 1e30 for a parallel ray."""
+    axis, the ``2 d - 1`` blocks of ``2^bshift`` cells centred on the block holding cell ``c``
+    (block indices ``b - d + 1 .. b + d - 1``); 1e30 for a parallel ray."""
+    b = c >> bshift
     if inv > 0.0:
-        return (lo + (((c >> bshift) + 1) << bshift) * cell - o) * inv
+        return (lo + ((b + d) << bshift) * cell - o) * inv
     if inv < 0.0:
-        return (lo + ((c >> bshift) << bshift) * cell - o) * inv
+        return (lo + ((b - d + 1) << bshift) * cell - o) * inv
     return 1e30
 
 
 @nb.njit(inline="always")
-def _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, near, step, offset):
-    """Lattice index to continue from when sample ``m`` lies in an empty block of ``(2^bshift)^3``
-    cells (:func:`voxfuse.rendering.sampling.block_occupancy`; the block holding cell
-    ``(ci, cj, ck)``): the last sample at or before the ray's exit from that block, and at least
-    ``m + 1``. Every sample skipped lies a whole step before the exit, so inside the empty block.
-    ``ix, iy, iz``: the reciprocal direction (:func:`_ray_setup`)."""
-    t_exit = min(_exit_along(ox, ix, lo[0], cell[0], ci, bshift), _exit_along(oy, iy, lo[1], cell[1], cj, bshift),
-                 _exit_along(oz, iz, lo[2], cell[2], ck, bshift))
+def _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, d, near, step, offset):
+    """Lattice index to continue from when sample ``m`` lies in a block of ``(2^bshift)^3`` cells
+    (the block holding cell ``(ci, cj, ck)``) at chessboard distance ``d >= 1`` from the nearest
+    occupied block (:func:`voxfuse.rendering.sampling.block_distances`): the cube of ``(2 d - 1)^3``
+    blocks centred on it is empty, so the march continues from the last sample at or before the
+    ray's exit from that cube, and at least ``m + 1``. Every sample skipped lies a whole step before
+    the exit, so inside the empty cube. ``ix, iy, iz``: the reciprocal direction (:func:`_ray_setup`)."""
+    t_exit = min(_exit_along(ox, ix, lo[0], cell[0], ci, bshift, d), _exit_along(oy, iy, lo[1], cell[1], cj, bshift, d),
+                 _exit_along(oz, iz, lo[2], cell[2], ck, bshift, d))
     return max(m + 1, int(np.floor((t_exit - near) / step - offset)))
 
 
@@ -253,8 +256,9 @@ def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, c
             ci = min(max(int(ax + t * bx), 0), gx - 1)
             cj = min(max(int(ay + t * by), 0), gy - 1)
             ck = min(max(int(az + t * bz), 0), gz - 1)
-            if not blocks[ci >> bshift, cj >> bshift, ck >> bshift]:
-                m = _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, near, step, offsets[r])
+            d = np.int64(blocks[ci >> bshift, cj >> bshift, ck >> bshift])
+            if d:
+                m = _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, d, near, step, offsets[r])
                 continue
             if occ[ci, cj, ck]:
                 sigma = _density_at(raw, a2x + t * b2x, a2y + t * b2y, a2z + t * b2z, shift, inv_unit)
@@ -367,7 +371,8 @@ def pack_rows(buffer, counts, starts, out):
 @nb.njit(inline="always")
 def _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, step, near, far, out_t, write, base):
     """March ray ``r``; count samples (write=False) or store their t from index ``base``. Empty
-    blocks (``blocks[b]`` False) are crossed in one step."""
+    blocks (``blocks[b]``, their distance to the nearest occupied block, above 0) are crossed in one
+    step with the empty blocks around them."""
     ox, oy, oz, ix, iy, iz, t0, t1 = _ray_setup(origins, dirs, r, lo, hi, near, far)
     if t1 <= t0:
         return 0
@@ -386,8 +391,9 @@ def _march_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, cell, ste
             ci = min(max(int(ax + t * bx), 0), gx - 1)
             cj = min(max(int(ay + t * by), 0), gy - 1)
             ck = min(max(int(az + t * bz), 0), gz - 1)
-            if not blocks[ci >> bshift, cj >> bshift, ck >> bshift]:
-                m = _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, near, step, offsets[r])
+            d = np.int64(blocks[ci >> bshift, cj >> bshift, ck >> bshift])
+            if d:
+                m = _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, d, near, step, offsets[r])
                 continue
             if occ[ci, cj, ck]:
                 if write:

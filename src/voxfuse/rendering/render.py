@@ -25,7 +25,7 @@ import torch
 
 from ..types import Rays, RenderOutput
 from .compositing import accumulate, composite, weights_from_alphas
-from .sampling import DensityGrid, MarchRows, block_occupancy, march_rays, march_visible, march_visible_rows
+from .sampling import DensityGrid, MarchRows, block_distances, march_rays, march_visible, march_visible_rows
 
 
 class RadianceField(Protocol):
@@ -71,7 +71,7 @@ def render_rays(
     blocks: np.ndarray | None = None,
 ) -> RenderOutput:
     """Volume-render ``rays`` (see module doc). ``offsets`` jitter the sample lattice per ray;
-    ``blocks`` is the occupancy's :func:`~voxfuse.rendering.sampling.block_occupancy` (computed when
+    ``blocks`` is the occupancy's :func:`~voxfuse.rendering.sampling.block_distances` (computed when
     not given)."""
     step = field.step * settings.step_scale
     if settings.weight_threshold > 0:
@@ -99,7 +99,7 @@ def render_chunked(
     if settings.deferred and settings.weight_threshold <= 0:
         raise ValueError("deferred shading needs a weight threshold > 0 (its samples come from the visibility-aware marcher)")
     outs = []
-    blocks = block_occupancy(occupancy) if blocks is None else blocks
+    blocks = block_distances(occupancy) if blocks is None else blocks
     per_ray = background is not None and background.ndim == 2
     with torch.no_grad():
         for s in range(0, len(rays), chunk):

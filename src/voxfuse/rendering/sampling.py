@@ -3,8 +3,10 @@
 Samples lie on the lattice ``t_m = near + (m + offset) * step`` (one offset per ray, random in
 training to avoid banding, 0.5 at evaluation); a sample is kept when ``t_m`` is inside the box,
 inside ``[near, far]`` and its cell is occupied. Each sample stands for an interval ``delta = step``.
-The marchers cross empty blocks of ``BLOCK^3`` cells in one step (the same samples as stepping
-through them; tests compare against :func:`march_rays_reference`).
+The marchers cross empty space in steps of whole blocks of ``BLOCK^3`` cells: from a sample in an
+empty block at chessboard distance ``d`` (in blocks) from the nearest occupied block, the cube of
+``(2 d - 1)^3`` blocks around it is empty and is crossed in one step (:func:`block_distances`; the
+same samples as stepping through them; tests compare against :func:`march_rays_reference`).
 """
 
 from __future__ import annotations
@@ -13,12 +15,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy import ndimage
 
 from ..types import Rays, Samples
 from . import kernels, sparse_kernels
 from .scratch import scratch
 
-BLOCK_SHIFT = 4  # empty-space blocks of 2^4 = 16 cells per axis are skipped in one step (fastest of 4, 8, 16 on lego)
+# Empty-space blocks of 2^3 = 8 cells per axis. Lego at 400x400 (threshold 1e-3, 2 threads): a march
+# 79.6 ms with 16^3 blocks crossed one at a time (before block_distances), 78.6 with distances,
+# 71.7 with 8^3 and distances (70.6 with 4^3); 100x100 at training's 1e-4: 5.7, 5.5, 4.9 (4.7) ms.
+BLOCK_SHIFT = 3
 BLOCK = 1 << BLOCK_SHIFT
 
 
@@ -49,13 +55,27 @@ def block_occupancy(occupancy: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(blocks)
 
 
+def block_distances(occupancy: np.ndarray) -> np.ndarray:
+    """Chessboard distance, in blocks, from each block of :func:`block_occupancy` to the nearest
+    occupied one: 0 for an occupied block, ``d`` when the ``(2 d - 1)^3`` blocks centred on it are
+    all empty (uint8, capped at 255; 255 everywhere for an empty grid). What the marchers take as
+    ``blocks``. Building it takes a few ms for lego's 2.1 M cells (``block_occupancy`` and scipy's
+    chessboard distance transform over the blocks)."""
+    occupied = block_occupancy(occupancy)
+    if not occupied.any():
+        return np.full(occupied.shape, 255, np.uint8)
+    return np.minimum(ndimage.distance_transform_cdt(~occupied, metric="chessboard"), 255).astype(np.uint8)
+
+
 def _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks) -> tuple:
     origins = _f32(rays.origins.detach().numpy())
     n = origins.shape[0]
     offs = np.full(n, 0.5, np.float32) if offsets is None else _f32(offsets)
     cell = _f32((np.asarray(hi) - np.asarray(lo)) / np.array(occupancy.shape))
     occ = np.ascontiguousarray(occupancy, dtype=np.bool_)
-    blocks = block_occupancy(occ) if blocks is None else blocks
+    blocks = block_distances(occ) if blocks is None else blocks
+    if blocks.dtype != np.uint8:
+        raise TypeError(f"blocks must be block_distances(occupancy) (uint8), not {blocks.dtype}")
     return (origins, _f32(rays.dirs.detach().numpy()), offs, _f32(lo), _f32(hi), occ, blocks, BLOCK_SHIFT, cell,
             np.float32(step), np.float32(near), np.float32(far))
 
@@ -83,7 +103,7 @@ def march_rays(
     blocks: np.ndarray | None = None,
 ) -> Samples:
     """Fast sampler (numba). ``occupancy`` is a bool ``[Gx, Gy, Gz]`` grid of cells over [lo, hi];
-    ``blocks`` its :func:`block_occupancy` (computed when not given)."""
+    ``blocks`` its :func:`block_distances` (computed when not given)."""
     args = _march_args(rays, lo, hi, occupancy, step, near, far, offsets, blocks)
     counts = np.empty(len(rays), np.int64)
     kernels.march_count(*args, counts)

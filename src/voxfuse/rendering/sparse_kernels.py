@@ -168,8 +168,9 @@ def _march_visible_one(r, origins, dirs, offsets, lo, hi, occ, blocks, bshift, c
             ci = min(max(int(ax + t * bx), 0), gx - 1)
             cj = min(max(int(ay + t * by), 0), gy - 1)
             ck = min(max(int(az + t * bz), 0), gz - 1)
-            if not blocks[ci >> bshift, cj >> bshift, ck >> bshift]:
-                m = _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, near, step, offsets[r])
+            d = np.int64(blocks[ci >> bshift, cj >> bshift, ck >> bshift])
+            if d:
+                m = _after_empty_block(m, ox, oy, oz, ix, iy, iz, lo, cell, ci, cj, ck, bshift, d, near, step, offsets[r])
                 continue
             if occ[ci, cj, ck]:
                 sigma = _density_at(links, raw, a2x + t * b2x, a2y + t * b2y, a2z + t * b2z, shift, inv_unit)
