@@ -103,7 +103,6 @@ def measure(run: Path, moving_size: int | None, threads: int | None, drag_s: flo
         return {
             "moving_size": moving_size or "adaptive",
             "render_threads": threads or "auto",
-            "full_quality_threads": "every core (voxfuse view's default)",
             "drag_seconds": drag_s,
             "moving_frames_per_s": round(fps, 2),
             "moving_long_side_median": statistics.median(sides) if sides else None,

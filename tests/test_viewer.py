@@ -18,7 +18,6 @@ import time
 import urllib.request
 from pathlib import Path
 
-import numba
 import numpy as np
 import pytest
 import torch
@@ -409,7 +408,7 @@ def test_browser_draws_the_scene_and_follows_the_camera(chromium, scene):
     from voxfuse.viewer.browser import drag, open_viewer_page, received_frames
 
     cap = render_capture(n_views=12, size=32)
-    with Viewer(scene, port=0, full_threads=2) as viewer:
+    with Viewer(scene, port=0) as viewer:
         viewer.set_cameras(cap.intrinsics, cap.world_from_cam, cap.height, cap.width)
         viewer.set_cameras_visible(False)
         with open_viewer_page(viewer.url, 800, 600) as page:
@@ -442,9 +441,6 @@ def test_browser_draws_the_scene_and_follows_the_camera(chromium, scene):
             moved = _wait_for(lambda: next((f for f in viewer.frame_log()[n:] if f.full and f.sent_at > released), None),
                               what="a full-quality frame after the drag")
             assert any(not f.full for f in viewer.frame_log()[n:])  # small frames while moving
-            # one thread while moving (the browser draws), full_threads once still
-            assert {f.threads for f in viewer.frame_log()[n:] if not f.full} == {1}
-            assert moved.threads == min(2, numba.config.NUMBA_NUM_THREADS)
             assert np.abs(moved.world_from_cam - first.world_from_cam).max() > 0.1
             page.wait_for_timeout(2000)
             after = _screenshot(page)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -34,11 +33,8 @@ def add_parser(sub, name: str) -> None:
                    help="long side in pixels of the frames rendered while the camera moves (default: adapted so "
                    "that a frame takes about 0.1 s)")
     p.add_argument("--threads", type=options.threads(), default=1, metavar="N",
-                   help="CPU threads for the frames rendered while the camera moves (default 1: measured faster than 2 on a busy 2-core machine, "
+                   help="CPU threads for rendering (default 1: measured faster than 2 on a busy 2-core machine, "
                    "and it leaves a core to the browser; try 2 on an idle machine)")
-    p.add_argument("--full-threads", type=options.threads(), metavar="N",
-                   help="CPU threads for the full-quality frame once the camera stops (default: every core; "
-                   "the browser is idle then)")
     p.set_defaults(run=run)
 
 
@@ -47,8 +43,7 @@ def run(args) -> int:
 
     scene, cfg, state = load_run(args.run_dir)
     viewer = Viewer(scene, host=args.host or LOCAL_HOST, port=args.port, allow_remote=args.host is not None,
-                    full_size=args.full_size, moving_size=args.moving_size, render_threads=args.threads,
-                    full_threads=args.full_threads or os.cpu_count())
+                    full_size=args.full_size, moving_size=args.moving_size, render_threads=args.threads)
     try:
         viewer.add_history(_history(args.run_dir, state))
         where = " (every interface of this machine)" if args.host in ("0.0.0.0", "::") else ""

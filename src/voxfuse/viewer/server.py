@@ -76,7 +76,6 @@ class FrameRecord:
     mode: str
     intrinsics: np.ndarray  # [fx, fy, cx, cy] of the rendered image
     world_from_cam: np.ndarray  # OpenCV camera the browser reported
-    threads: int  # numba threads of the render thread while it rendered this frame
 
 
 @dataclasses.dataclass
@@ -113,16 +112,12 @@ class Viewer:
     than two (256x256: 0.8-1.2 s against 3.1-4.2 s; 128x128: 0.18 s against 0.56-0.79 s), whose
     parallel regions wait for both cores; and it leaves a core to training and to the browser.
     Measuring the faster count while running was tried and was worse (frames of different sizes
-    and a noisy machine make the per-pixel costs incomparable). ``full_threads`` (default
-    ``render_threads``) is the count for full-quality frames: ``voxfuse view`` gives them every
-    core, since the browser has nothing to draw while the camera is still (lego 400x400 on 2 cores:
-    0.31 s with 2 threads against 0.56 s with 1).
+    and a noisy machine make the per-pixel costs incomparable).
     """
 
     def __init__(self, scene: FittedScene, *, host: str = LOCAL_HOST, port: int = 8080, allow_remote: bool = False,
                  full_size: int = 400, moving_size: int | None = None, target_frame_s: float = 0.1,
-                 still_s: float = 0.1, render_threads: int = 1, full_threads: int | None = None,
-                 label: str = "voxfuse"):
+                 still_s: float = 0.1, render_threads: int = 1, label: str = "voxfuse"):
         check_host(host, allow_remote)
         check_port_free(host, port)
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner
@@ -136,7 +131,6 @@ class Viewer:
         self.full_size = int(full_size)
         self.still_s = float(still_s)
         self.render_threads = int(render_threads)
-        self.full_threads = int(full_threads or render_threads)
         self.resolution = MovingResolution(target_frame_s, max_side=self.full_size, fixed=moving_size)
         self.frames: deque[FrameRecord] = deque(maxlen=10000)
         self.last_image: np.ndarray | None = None
@@ -380,7 +374,8 @@ class Viewer:
 
     # rendering (the render thread) ---------------------------------------------------------------
     def _render_loop(self) -> None:
-        threads = None
+        torch.set_num_threads(self.render_threads)  # both per thread: the caller's threads keep theirs
+        numba.set_num_threads(min(self.render_threads, numba.config.NUMBA_NUM_THREADS))
         while True:
             with self._cond:
                 if self._closed:
@@ -390,11 +385,6 @@ class Viewer:
                     self._cond.wait(timeout=wait)
                     continue
                 scene, mode = self._scene, self._mode
-            wanted = self.full_threads if job.full else self.render_threads
-            if wanted != threads:  # both per thread: the caller's threads keep theirs
-                threads = wanted
-                torch.set_num_threads(threads)
-                numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
             try:
                 self._render_job(job, scene, mode)
             except Exception:  # keep serving; a broken frame must not end the viewer
@@ -435,7 +425,7 @@ class Viewer:
             job.view.rendered_version, job.view.rendered_full = job.version, job.full
             sent = time.perf_counter()
             seconds = sent - t0  # the whole frame: render, shading, JPEG encoding
-            self.frames.append(FrameRecord(sent, height, width, job.full, seconds, mode, intr, pose, numba.get_num_threads()))
+            self.frames.append(FrameRecord(sent, height, width, job.full, seconds, mode, intr, pose))
             self.last_image = image
         self.resolution.record(seconds, height * width)
         self._show_status(height, width, seconds, job.full)
