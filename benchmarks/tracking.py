@@ -46,6 +46,7 @@ from voxfuse.poses.odometry import frame_to_frame_odometry
 
 KINECT_ACCEL_FROM_CAM = np.diag([-1.0, -1.0, 1.0, 1.0])
 CHAIRS = ["341c9b0583d31770492d9da2668ec34c", "341fcdd8a40a2612456cbf78e1e89022"]
+TRACK_ARGS: list[str] = []  # --track-args: appended to every `voxfuse track` command
 
 
 def run_voxfuse(args: list[str], ok_codes=(0,)) -> dict:
@@ -82,7 +83,7 @@ def anchor(capture, times) -> dict:
 
 def tracked(capture_path: Path, out: Path, gt_times, gt_poses, extra: list[str]) -> dict:
     shutil.rmtree(out, ignore_errors=True)
-    run = run_voxfuse(["track", str(capture_path), "--out", str(out)] + extra, ok_codes=(0, 1))
+    run = run_voxfuse(["track", str(capture_path), "--out", str(out)] + extra + TRACK_ARGS, ok_codes=(0, 1))
     status = json.loads((out / "track_status.json").read_text())
     # Every frame, lost ones at their motion-model guess (transforms.json holds them all) ...
     row = {**ate(gt_times, read_transforms_json(out / "transforms.json")[1], gt_times, gt_poses), **status["counts"],
@@ -148,8 +149,10 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("bench_output") / "tracking")
     p.add_argument("--cases", nargs="+", default=["7scenes", "tum", "chairs"], choices=["7scenes", "tum", "chairs"])
     p.add_argument("--chair-size", type=int, default=256)
+    p.add_argument("--track-args", default="", help='options for every `voxfuse track`, e.g. "--reference previous"')
     args = p.parse_args()
-    results = {"load_average_start": os.getloadavg()}
+    TRACK_ARGS.extend(args.track_args.split())
+    results = {"track_args": TRACK_ARGS, "load_average_start": os.getloadavg()}
     if "7scenes" in args.cases:
         results["redkitchen_160x120"] = sevenscenes(args.out)
     if "tum" in args.cases:
@@ -168,7 +171,7 @@ def main() -> None:
                 cols = {k: row[k] for k in ("ate_cm", "ate_percent_of_path", "frames_per_second", "command_wall_s",
                                              "peak_rss_mb", "tracked", "imu-only", "lost", "ate_cm_not_lost") if k in row}
                 print(f"{case:28s} {method:30s} {json.dumps(cols)}")
-    write_json(args.out.parent / "tracking.json", {"benchmark": "tracking", "machine": machine(), "results": results})
+    write_json(args.out.with_suffix(".json"), {"benchmark": "tracking", "machine": machine(), "results": results})
 
 
 if __name__ == "__main__":

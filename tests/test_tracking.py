@@ -26,7 +26,7 @@ from voxfuse.io.tum import read_tum_trajectory
 from voxfuse.poses.odometry import (LocalModel, OdometryConfig, align, constrained_directions, count_valid_depth,
                                     image_array, point_to_plane_information, point_to_plane_information_reference,
                                     pyramid_levels, rgbd_image)
-from voxfuse.poses.tracker import (TrackerConfig, _right_information, _to_imu_information, constant_velocity,
+from voxfuse.poses.tracker import (REFERENCES, TrackerConfig, _right_information, _to_imu_information, constant_velocity,
                                    motion_model, rotation_angle_deg, track)
 from voxfuse.sim import procedural
 from voxfuse.sim.simulate import default_imu_from_cam
@@ -249,10 +249,11 @@ def _config():
     return TrackerConfig(odometry=OdometryConfig(depth_max=6.0, voxel_size=0.02, min_valid_pixels=100))
 
 
+@pytest.mark.parametrize("reference", REFERENCES)
 @pytest.mark.parametrize("use_imu", [False, True])
-def test_track_a_tiny_capture(capture, use_imu):
+def test_track_a_tiny_capture(capture, use_imu, reference):
     with _quiet():
-        result = track(capture, _config(), use_imu=use_imu)
+        result = track(capture, dataclasses.replace(_config(), reference=reference), use_imu=use_imu)
     assert [f.status for f in result.frames] == ["tracked"] * capture.n_frames
     assert np.allclose(result.world_from_cam[0], capture.world_from_cam[0], atol=1e-6)  # the gauge
     assert _ate(result, capture) < 0.01  # metres, over a path of about 0.3 m
@@ -283,6 +284,11 @@ def test_lost_frames_are_reported_and_the_imu_carries_them(capture):
 
 
 # --- bad input ------------------------------------------------------------------------------------
+
+
+def test_an_unknown_reference_is_refused(capture):
+    with pytest.raises(ValueError, match="reference 'frame'"):
+        track(capture, dataclasses.replace(_config(), reference="frame"), use_imu=False)
 
 
 def test_a_capture_without_depth_is_refused(capture):

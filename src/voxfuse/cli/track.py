@@ -34,7 +34,7 @@ from ..io.formats import detect_format
 from ..io.posed_transforms import source_files, write_posed_transforms
 from ..io.tum import write_tum_trajectory
 from ..poses.odometry import METHODS, OdometryConfig
-from ..poses.tracker import TrackerConfig, TrackResult, track
+from ..poses.tracker import REFERENCES, TrackerConfig, TrackResult, track
 from . import options
 
 #: The shared 7-Scenes copy keeps every second frame of a 30 Hz recording.
@@ -69,6 +69,10 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--voxel-size", type=options.positive(), default=od.voxel_size, metavar="M",
                    help="TSDF voxel of the model (m)")
     p.add_argument("--depth-max", type=options.positive(), default=od.depth_max, metavar="M", help="ignore depth beyond this (m)")
+    p.add_argument("--reference", choices=REFERENCES, default=d.reference,
+                   help="what each frame aligns to: model (the TSDF ray-cast at the keyframe), previous (the TSDF "
+                   "ray-cast at the previous frame's pose, every frame: slower, usually more accurate), keyframe "
+                   "(the keyframe's own RGB-D image)")
     p.add_argument("--integrate-all", action="store_true",
                    help="fuse every tracked frame into the model, not only keyframes (slower, slightly more accurate)")
     p.add_argument("--imu-noise", default=d.imu_noise, help="IMU noise densities to assume (voxfuse.sensors presets)")
@@ -95,7 +99,8 @@ def read_extrinsic(path: Path) -> np.ndarray:
 
 def tracker_config(args) -> TrackerConfig:
     odo = dataclasses.replace(OdometryConfig(), method=args.method, voxel_size=args.voxel_size, depth_max=args.depth_max)
-    return dataclasses.replace(TrackerConfig(), odometry=odo, imu_noise=args.imu_noise, integrate_all=args.integrate_all)
+    return dataclasses.replace(TrackerConfig(), odometry=odo, imu_noise=args.imu_noise, integrate_all=args.integrate_all,
+                               reference=args.reference)
 
 
 def _imu_keys(capture_path: Path, fmt: str, result: TrackResult, capture) -> dict:

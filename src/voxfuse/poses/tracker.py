@@ -61,6 +61,7 @@ from . import imu as imu_lib
 from .odometry import LocalModel, OdometryConfig, align, compile_information_kernel, count_valid_depth, rgbd_image
 
 STATUSES = ("tracked", "imu-only", "lost")
+REFERENCES = ("model", "previous", "keyframe")
 GRAVITY_MAGNITUDE = 9.81
 
 
@@ -69,7 +70,10 @@ class TrackerConfig:
     """Tracker settings (metres, degrees, seconds)."""
 
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
-    reference: str = "model"  # model: the TSDF ray-cast from the keyframe; keyframe: the keyframe's own RGB-D
+    #: What each frame is aligned to (:data:`REFERENCES`): "model", the TSDF ray-cast at the keyframe's
+    #: pose; "previous", the TSDF ray-cast at the previous frame's pose, every frame (the map seen from
+    #: nearby, one ray cast a frame); "keyframe", the keyframe's own RGB-D image.
+    reference: str = "model"
     # Keyframe spacing, measured on 7-Scenes redkitchen (ATE without IMU): 5 cm / 5 deg 2.93 cm,
     # 10 cm / 10 deg 2.72 cm, 15 cm / 15 deg 2.60 cm, 20 cm / 20 deg 2.58 cm, 30 cm / 30 deg 2.72 cm.
     keyframe_translation: float = 0.15
@@ -439,12 +443,22 @@ def first_pose(capture: Capture, mode: str, use_imu: bool) -> tuple[np.ndarray, 
     return pose, "identity"
 
 
+def keyframe_reference(model: LocalModel, image, pose: np.ndarray, reference: str):
+    """What frames after a new keyframe at ``pose`` align to: its RGB-D ``image`` ("keyframe"), the model
+    ray-cast at its pose ("model"), or nothing ("previous" ray-casts at each frame's previous pose)."""
+    if reference == "keyframe":
+        return image
+    return model.render(pose) if reference == "model" else None
+
+
 def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = True, fps: float | None = None,
           first: str = "capture", progress=None) -> TrackResult:
     """Estimate ``world_from_cam`` for every frame of ``capture`` (see the module docstring).
 
     ``progress``: optional callable taking the number of frames done (for a progress bar)."""
     cfg = cfg or TrackerConfig()
+    if cfg.reference not in REFERENCES:
+        raise ValueError(f"reference {cfg.reference!r}: expected one of {', '.join(REFERENCES)}")
     check_trackable(capture, use_imu)
     times = frame_times(capture, fps)
     inertial = use_imu and capture.imu is not None
@@ -480,7 +494,7 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
     last_tracked = float(times[0])
     image0 = rgbd_image(capture.images[0], capture.depths[0])
     model.integrate(image0, pose0)
-    kf = {"index": 0, "pose": pose0, "ref": model.render(pose0) if cfg.reference == "model" else image0,
+    kf = {"index": 0, "pose": pose0, "ref": keyframe_reference(model, image0, pose0, cfg.reference),
           "n_valid": count_valid_depth(capture.depths[0], ocfg)}
     records = [FrameRecord(0, names[0], float(times[0]), "tracked", "first frame (gauge)", 1.0, kf["n_valid"], True)]
     records[0].ms = 1000 * (time.perf_counter() - t_start)
@@ -501,6 +515,9 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
         if relocalise:
             with clock("render"):
                 ref, ref_pose, ref_key = model.render(prediction, whole_map=True), prediction, None
+        elif cfg.reference == "previous":
+            with clock("render"):
+                ref, ref_pose, ref_key = model.render(poses[-1]), poses[-1], None
         else:
             ref, ref_pose, ref_key = kf["ref"], kf["pose"], kf["index"]
         valid_d = depth[(depth > ocfg.depth_min) & (depth < ocfg.depth_max)]
@@ -543,8 +560,8 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
                     model.integrate(image, pose)
             if new_kf:
                 with clock("render"):
-                    ref = model.render(pose) if cfg.reference == "model" else image
-                    kf = {"index": k, "pose": pose, "ref": ref, "n_valid": n_valid}
+                    kf = {"index": k, "pose": pose, "ref": keyframe_reference(model, image, pose, cfg.reference),
+                          "n_valid": n_valid}
                 rec.keyframe = True
         rec.ms = 1000 * (time.perf_counter() - t0)
         records.append(rec)
