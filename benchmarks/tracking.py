@@ -39,6 +39,7 @@ import numpy as np
 import open3d as o3d
 from _common import SHARED_DATA, VOXFUSE, machine, require, write_json
 
+from voxfuse.errors import VoxfuseError
 from voxfuse.evaluation.trajectory import read_transforms_json, trajectory_errors
 from voxfuse.io import load_capture
 from voxfuse.io.tum import read_tum_trajectory
@@ -66,7 +67,10 @@ def run_voxfuse(args: list[str], ok_codes=(0,)) -> dict:
 
 
 def ate(times, poses, gt_times, gt_poses) -> dict:
-    e = trajectory_errors(times, poses, gt_times, gt_poses)
+    try:
+        e = trajectory_errors(times, poses, gt_times, gt_poses)
+    except VoxfuseError as exc:  # e.g. every frame lost: the positions coincide, no alignment exists
+        return {"ate_cm": None, "ate_error": str(exc)}
     return {"ate_cm": round(100 * e.ate_m["rmse"], 3), "ate_percent_of_path": round(e.ate_percent_of_path, 3),
             "path_m": round(e.gt_path_length_m, 3), "rpe_frame_cm": round(100 * e.rpe_frame_m["rmse"], 3),
             "n_scored": e.n_associated}
