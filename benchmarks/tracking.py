@@ -44,6 +44,7 @@ from voxfuse.evaluation.trajectory import read_transforms_json, trajectory_error
 from voxfuse.io import load_capture
 from voxfuse.io.tum import read_tum_trajectory
 from voxfuse.poses.odometry import frame_to_frame_odometry
+from voxfuse.poses.timing import distinct_depth_maps, poses_at_colour_times
 
 KINECT_ACCEL_FROM_CAM = np.diag([-1.0, -1.0, 1.0, 1.0])
 CHAIRS = ["341c9b0583d31770492d9da2668ec34c", "341fcdd8a40a2612456cbf78e1e89022"]
@@ -77,10 +78,16 @@ def ate(times, poses, gt_times, gt_poses) -> dict:
 
 
 def anchor(capture, times) -> dict:
+    """The anchor gets the tracker's time handling: each distinct depth map once, its poses carried
+    to the colour frames' times (TUM), so that the two differ only in the odometry."""
     t0 = time.perf_counter()
+    measured = distinct_depth_maps(capture.depth_timestamps)[0] if capture.depth_timestamps is not None else None
+    frames = capture if measured is None else capture.subset(measured)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        poses = frame_to_frame_odometry(capture.images, capture.depths, capture.intrinsics[0],
-                                        capture.world_from_cam[0], "hybrid")
+        poses = frame_to_frame_odometry(frames.images, frames.depths, frames.intrinsics[0],
+                                        frames.world_from_cam[0], "hybrid")
+    if measured is not None:
+        poses = poses_at_colour_times(capture.depth_timestamps[measured], poses, capture.timestamps)
     seconds = time.perf_counter() - t0
     return {**ate(times, poses, times, capture.world_from_cam), "frames_per_second": round(capture.n_frames / seconds, 1)}
 

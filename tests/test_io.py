@@ -191,7 +191,9 @@ def test_tum_fixture_association_and_depth_scale(tmp_path):
     assert cap.n_frames == 4
     np.testing.assert_allclose(cap.depths[:, 0, 0], [1.0, 2.0, 3.0, 4.0])  # 5000 units per metre
     np.testing.assert_allclose(cap.intrinsics[0], [517.3, 516.5, 318.6, 255.3])  # freiburg1
-    np.testing.assert_allclose(cap.world_from_cam[1][0, 3], 0.13, atol=1e-9)  # nearest pose to t = 1.0333
+    # ground truth x = t - 0.9 at 100 Hz, interpolated to the colour time t = 1 + k / 30
+    np.testing.assert_allclose(cap.world_from_cam[:, 0, 3], 0.1 + np.arange(4) / 30, atol=1e-6)  # (6-digit times)
+    np.testing.assert_allclose(cap.depth_timestamps - cap.timestamps, 0.005, atol=1e-6)  # each depth map's own time
     assert cap.imu is not None and cap.imu.gyro is None and cap.imu.accel.shape == (40, 3)
 
 

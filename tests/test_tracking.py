@@ -15,6 +15,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 from gtsam.symbol_shorthand import X
+from scipy.spatial.transform import Rotation
 
 from voxfuse.camera import look_at_pose, world_rays
 from voxfuse.cli.main import main
@@ -28,6 +29,7 @@ from voxfuse.poses.odometry import (LocalModel, OdometryConfig, align, constrain
                                     pyramid_levels, rgbd_image)
 from voxfuse.poses.tracker import (REFERENCES, TrackerConfig, _right_information, _to_imu_information, constant_velocity,
                                    motion_model, rotation_angle_deg, track)
+from voxfuse.poses.timing import interpolate_poses, poses_at_colour_times
 from voxfuse.sim import procedural
 from voxfuse.sim.simulate import default_imu_from_cam
 from voxfuse.sim.trajectory import Attached, Trajectory, imu_readings
@@ -258,6 +260,74 @@ def test_track_a_tiny_capture(capture, use_imu, reference):
     assert np.allclose(result.world_from_cam[0], capture.world_from_cam[0], atol=1e-6)  # the gauge
     assert _ate(result, capture) < 0.01  # metres, over a path of about 0.3 m
     assert result.imu_used == ("gyroscope + accelerometer" if use_imu else "none")
+
+
+def _handheld() -> Trajectory:
+    return Trajectory("handheld", 40.0, np.array([0.0, 0.0, 0.25]), 1.5, 1.0, np.array([0.0, 0.0, 1.0]), seed=3)
+
+
+def test_interpolated_poses_turn_on_the_geodesic_and_move_on_the_line():
+    a, b = np.eye(4), np.eye(4)
+    b[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    b[:3, 3] = [2.0, 0.0, 0.0]
+    out = interpolate_poses([0.0, 1.0], [a, b], [0.0, 0.5, 1.0, 1.5, -0.5])
+    assert np.allclose(out[[0, 2]], [a, b])
+    angles = Rotation.from_matrix(out[:, :3, :3]).as_euler("zyx", degrees=True)[:, 0]
+    assert np.allclose(angles, [0, 45, 90, 135, -45])
+    assert np.allclose(out[:, 0, 3], [0, 1, 2, 3, -1])
+    assert np.allclose(interpolate_poses([3.0], [b], [0.0, 7.0]), [b, b])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        interpolate_poses([0.0, 0.0], [a, b], [0.5])
+
+
+def test_poses_from_depth_times_carried_to_colour_times_keep_the_gauge():
+    """The tracker's gauge puts the first colour frame's pose on the first depth map, so its
+    trajectory is the truth at the depth times moved by W = P_c0 P_d0^-1; carried to the colour
+    times and moved back so the first colour frame keeps its pose, it is the truth there."""
+    traj = _handheld()
+    depth_t = np.arange(20) / FPS
+    colour_t = depth_t + 0.012
+    truth_d, truth_c = traj.world_from_body(depth_t), traj.world_from_body(colour_t)
+    tracked = truth_c[0] @ np.linalg.inv(truth_d[0]) @ truth_d
+    out = poses_at_colour_times(depth_t, tracked, colour_t)
+    assert np.allclose(out[0], truth_c[0], atol=1e-12)
+    error = np.linalg.norm(out[:, :3, 3] - truth_c[:, :3, 3], axis=1).max()
+    unmoved = np.linalg.norm(truth_d[:, :3, 3] - truth_c[:, :3, 3], axis=1).max()  # each depth time's pose as it is
+    assert error < 5e-4 and error < 0.25 * unmoved, (error, unmoved)  # metres: constant velocity over 12 ms
+    assert max(rotation_angle_deg(np.linalg.inv(a) @ b) for a, b in zip(out, truth_c)) < 0.05  # degrees
+
+
+def test_depth_maps_taken_before_their_colour_frames_are_tracked_at_their_own_times():
+    """TUM-like timing: each depth map 1/30 s before its colour frame, whose pose is the ground
+    truth; frame 6 has no depth map of its own (it shares frame 5's, as TUM's nearest-depth
+    association does). The depth maps are tracked at their own times, once each, and the poses
+    carried to the colour frames' times."""
+    n, delay = 12, 1 / 30.0
+    traj = _handheld()
+    colour_t = np.arange(n) / FPS + delay
+    depth_t = colour_t - delay
+    depth_t[6] = depth_t[5]
+    intr = _intrinsics(SIZE)
+    frames = [_render(p, intr, SIZE) for p in traj.world_from_body(depth_t)]
+    cap = Capture(images=np.stack([c for c, _ in frames]), intrinsics=np.tile(intr, (n, 1)),
+                  world_from_cam=traj.world_from_body(colour_t), depths=np.stack([d for _, d in frames]),
+                  timestamps=colour_t, depth_timestamps=depth_t, source="timed capture",
+                  frame_names=[f"frame_{k:04d}" for k in range(n)]).validate()
+    with _quiet():
+        result = track(cap, _config(), use_imu=False)
+    assert [f.status for f in result.frames] == ["tracked"] * n
+    assert "depth map shared with frame 5" in result.frames[6].reason
+    assert [f.index for f in result.frames] == list(range(n))
+    assert np.allclose(result.timestamps, colour_t)
+    assert np.allclose(result.world_from_cam[0], cap.world_from_cam[0], atol=1e-9)  # the gauge
+    assert _ate(result, cap) < 0.01
+
+
+def test_a_capture_subset_renumbers_its_splits(capture):
+    sub = capture.subset([0, 2, 8, 9])
+    assert sub.n_frames == 4 and sub.frame_names == ["frame_0000", "frame_0002", "frame_0008", "frame_0009"]
+    assert np.array_equal(sub.timestamps, capture.timestamps[[0, 2, 8, 9]])
+    assert np.array_equal(sub.splits["test"], [0, 2]) and np.array_equal(sub.splits["train"], [1, 3])
 
 
 def _drop_depth(cap: Capture, frames) -> Capture:

@@ -5,6 +5,7 @@ Shapes use the names ``N`` (frames), ``H``, ``W``, ``n_rays``, ``n_samples`` and
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,6 +77,9 @@ class Capture:
         imu: optional IMU stream; imu_from_cam: 4x4 extrinsic; gravity_world: 3-vector (m/s^2).
         skipped_frames: names of frames the capture lists but whose image file is missing, left out
             on request (``--skip-missing``); empty otherwise.
+        depth_timestamps: optional float64 ``[N]`` (s): when each frame's depth map was taken, where
+            that is not ``timestamps`` (TUM RGB-D pairs each colour image with the nearest depth map,
+            up to 17 ms away; two colour frames may share one). Poses are those of the colour frames.
     """
 
     images: np.ndarray
@@ -94,6 +98,7 @@ class Capture:
     imu_from_cam: np.ndarray | None = None
     gravity_world: np.ndarray | None = None
     skipped_frames: list[str] = field(default_factory=list)
+    depth_timestamps: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -137,7 +142,31 @@ class Capture:
         for name, idx in self.splits.items():
             if len(idx) and (idx.min() < 0 or idx.max() >= n):
                 raise VoxfuseError(f"{self.source}: split '{name}' indexes frames outside 0..{n - 1}")
+        if self.depth_timestamps is not None:
+            if self.depth_timestamps.shape != (n,) or self.depths is None:
+                raise VoxfuseError(f"{self.source}: depth timestamps need depth maps and one time per frame")
+            if np.any(np.diff(self.depth_timestamps) < 0):
+                k = int(np.argmax(np.diff(self.depth_timestamps) < 0)) + 1
+                raise VoxfuseError(f"{self.source}: the depth map of frame {k} was taken before that of frame {k - 1}")
         return self
+
+    def subset(self, frames) -> "Capture":
+        """Only ``frames`` (increasing indices), renumbered ``0..len(frames) - 1``; each split keeps
+        those of its frames that remain."""
+        frames = np.asarray(frames, np.int64)
+        new_index = np.full(self.n_frames, -1)
+        new_index[frames] = np.arange(len(frames))
+
+        def take(a):
+            return None if a is None else a[frames]
+
+        return dataclasses.replace(
+            self, images=self.images[frames], intrinsics=self.intrinsics[frames], world_from_cam=self.world_from_cam[frames],
+            depths=take(self.depths), distortion=take(self.distortion), timestamps=take(self.timestamps),
+            masks=take(self.masks), depth_timestamps=take(self.depth_timestamps),
+            frame_names=[self.frame_names[k] for k in frames] if len(self.frame_names) == self.n_frames else [],
+            splits={name: new_index[idx][new_index[idx] >= 0] for name, idx in self.splits.items()},
+        )
 
 
 @dataclass

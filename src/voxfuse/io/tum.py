@@ -1,8 +1,10 @@
 """TUM formats: trajectories (``t tx ty tz qx qy qz qw``) and TUM RGB-D sequence folders
 (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``, optional ``accelerometer.txt``; depth PNGs in
-units of 1/5000 m). Each colour frame is associated with the nearest depth frame and the nearest
-ground-truth pose within ``ASSOCIATION_TOLERANCE_S``; frames without both are skipped and counted
-in the capture's source note. Intrinsics: the published values of freiburg1/2/3 when the folder
+units of 1/5000 m). Each colour frame is associated with the nearest depth frame (its time kept as
+the capture's ``depth_timestamps``) and with ground truth within ``ASSOCIATION_TOLERANCE_S``; frames
+without both are skipped and counted in the capture's source note. The ground-truth pose is
+interpolated to the colour frame's time between the two motion-capture samples around it (when both
+are within the tolerance; else the nearest sample). Intrinsics: the published values of freiburg1/2/3 when the folder
 name says which, else the ROS defaults (525, 525, 319.5, 239.5)."""
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import VoxfuseError
+from ..poses.timing import interpolate_poses
 from ..types import Capture, ImuSamples
 from .common import FrameStack, holdout_splits, read_numeric_rows, read_text_lines, rotations_from_quaternions, scale_intrinsics
 from .images import downscale_depth, downscale_image, read_depth, read_rgb
@@ -97,6 +100,22 @@ def _nearest(query: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return idx, np.abs(times[idx] - query)
 
 
+def ground_truth_at(query: np.ndarray, gt_t: np.ndarray, gt_pose: np.ndarray) -> np.ndarray:
+    """Ground-truth poses at ``query`` times: interpolated between the samples just before and after
+    (:func:`~voxfuse.poses.timing.interpolate_poses`) when both are within ``ASSOCIATION_TOLERANCE_S``,
+    else the nearest sample."""
+    nearest, _ = _nearest(query, gt_t)
+    after = np.clip(np.searchsorted(gt_t, query), 1, len(gt_t) - 1)
+    before = after - 1
+    inside = (gt_t[before] <= query) & (query <= gt_t[after])
+    close = (query - gt_t[before] <= ASSOCIATION_TOLERANCE_S) & (gt_t[after] - query <= ASSOCIATION_TOLERANCE_S)
+    out = gt_pose[nearest].copy()
+    between = inside & close
+    if len(gt_t) > 1 and between.any():
+        out[between] = interpolate_poses(gt_t, gt_pose, query[between])
+    return out
+
+
 def is_tum(folder: Path) -> bool:
     return (folder / "rgb.txt").is_file() and (folder / "depth.txt").is_file()
 
@@ -112,7 +131,7 @@ def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
     depth_t, depth_files = _file_list(folder, "depth.txt")
     gt_t, gt_pose = read_tum_trajectory(folder / "groundtruth.txt")
     d_idx, d_gap = _nearest(rgb_t, depth_t)
-    p_idx, p_gap = _nearest(rgb_t, gt_t)
+    _, p_gap = _nearest(rgb_t, gt_t)
     keep = np.flatnonzero((d_gap <= ASSOCIATION_TOLERANCE_S) & (p_gap <= ASSOCIATION_TOLERANCE_S))
     if len(keep) == 0:
         raise VoxfuseError(f"{folder}: no colour frame has depth and a pose within {ASSOCIATION_TOLERANCE_S} s")
@@ -130,11 +149,12 @@ def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
     return Capture(
         images=images.array(),
         intrinsics=np.tile(scale_intrinsics(base, downscale), (n, 1)),
-        world_from_cam=gt_pose[p_idx[keep]],
+        world_from_cam=ground_truth_at(rgb_t[keep], gt_t, gt_pose),
         depths=depths.array(),
         timestamps=rgb_t[keep],
         splits=holdout_splits(n),
         frame_names=[rgb_files[i].stem for i in keep],
         source=f"tum:{folder} ({len(rgb_t) - n} of {len(rgb_t)} colour frames without depth or pose skipped)",
         imu=imu,
+        depth_timestamps=depth_t[d_idx[keep]],
     ).validate()

@@ -1,6 +1,7 @@
 """Camera tracking for an RGB-D (+ IMU) capture: ``world_from_cam`` for every frame.
 
-Per frame ``k`` (time ``t_k``):
+Per frame ``k`` (time ``t_k``: its depth map's, where that differs from its colour image's; the poses
+are then carried to the colour times at the end, see :func:`_track_at_depth_times`):
 
 1. **Predict** the pose: from the IMU state when the IMU has a gyroscope (gtsam preintegration of
    ``[t_{k-1}, t_k]`` applied to the fused pose, velocity and bias of frame ``k-1``), else by
@@ -45,6 +46,7 @@ from the gyroscope or, without one, from the tracked camera rotations.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -58,6 +60,7 @@ from ..errors import VoxfuseError
 from ..sensors.imu import integrate_gyro
 from ..types import Capture, ImuSamples
 from . import imu as imu_lib
+from .timing import distinct_depth_maps, poses_at_colour_times
 from .odometry import LocalModel, OdometryConfig, align, compile_information_kernel, count_valid_depth, rgbd_image
 
 STATUSES = ("tracked", "imu-only", "lost")
@@ -443,6 +446,30 @@ def first_pose(capture: Capture, mode: str, use_imu: bool) -> tuple[np.ndarray, 
     return pose, "identity"
 
 
+def _track_at_depth_times(capture: Capture, cfg: TrackerConfig, use_imu: bool, first: str, progress) -> TrackResult:
+    """Track the depth maps at the times they were taken, then carry the poses to the colour frames'
+    times (:func:`~voxfuse.poses.timing.interpolate_poses`). A depth map that two colour frames share
+    is tracked once. The first colour frame keeps the gauge pose: the whole trajectory is moved by
+    the rigid transform that puts it there. (TUM fr1_xyz, depth 12 ms before colour on average:
+    see docs/tracking.md for what it is worth.)"""
+    depth_t, colour_t = capture.depth_timestamps, capture.timestamps
+    measured, owner = distinct_depth_maps(depth_t)
+    sub = dataclasses.replace(capture.subset(measured), timestamps=depth_t[measured], depth_timestamps=None)
+    result = track(sub, cfg, use_imu, None, first, progress)
+    if progress and len(measured) < capture.n_frames:
+        progress(capture.n_frames - len(measured))
+    poses = poses_at_colour_times(sub.timestamps, result.world_from_cam, colour_t)
+    names = capture.frame_names if len(capture.frame_names) == capture.n_frames else [f"frame {k}" for k in range(capture.n_frames)]
+    frames = []
+    for k, j in enumerate(owner):
+        rec = dataclasses.replace(result.frames[j], index=k, name=names[k], timestamp=float(colour_t[k]))
+        if measured[j] != k:
+            rec = dataclasses.replace(rec, keyframe=False, ms=0.0,
+                                      reason=(rec.reason + "; " if rec.reason else "") + f"depth map shared with frame {measured[j]}")
+        frames.append(rec)
+    return dataclasses.replace(result, world_from_cam=poses, timestamps=np.asarray(colour_t, np.float64), frames=frames)
+
+
 def keyframe_reference(model: LocalModel, image, pose: np.ndarray, reference: str):
     """What frames after a new keyframe at ``pose`` align to: its RGB-D ``image`` ("keyframe"), the model
     ray-cast at its pose ("model"), or nothing ("previous" ray-casts at each frame's previous pose)."""
@@ -459,6 +486,8 @@ def track(capture: Capture, cfg: TrackerConfig | None = None, use_imu: bool = Tr
     cfg = cfg or TrackerConfig()
     if cfg.reference not in REFERENCES:
         raise ValueError(f"reference {cfg.reference!r}: expected one of {', '.join(REFERENCES)}")
+    if capture.depth_timestamps is not None and capture.timestamps is not None:
+        return _track_at_depth_times(capture, cfg, use_imu, first, progress)
     check_trackable(capture, use_imu)
     times = frame_times(capture, fps)
     inertial = use_imu and capture.imu is not None
