@@ -9,6 +9,7 @@ name says which, else the ROS defaults (525, 525, 319.5, 239.5)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -125,8 +126,22 @@ def read_tum_accelerometer(path: Path) -> ImuSamples:
     return ImuSamples(rows[:, 0], rows[:, 1:4], None, source=str(path)).validate(linenos[0])
 
 
-def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
-    folder = Path(folder)
+@dataclass
+class TumFrames:
+    """The associated frames of a TUM RGB-D folder: colour files and times, the depth file and
+    time paired with each, the ground truth at each colour time, the intrinsics (640x480)."""
+
+    rgb_files: list[Path]
+    rgb_times: np.ndarray
+    depth_files: list[Path]
+    depth_times: np.ndarray
+    world_from_cam: np.ndarray
+    intrinsics: tuple[float, float, float, float]
+    n_listed: int  # colour frames rgb.txt lists (skipped ones included)
+
+
+def associate_tum(folder: Path) -> TumFrames:
+    """Pair each colour frame with the nearest depth map and ground truth (module docstring)."""
     rgb_t, rgb_files = _file_list(folder, "rgb.txt")
     depth_t, depth_files = _file_list(folder, "depth.txt")
     gt_t, gt_pose = read_tum_trajectory(folder / "groundtruth.txt")
@@ -136,25 +151,32 @@ def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
     if len(keep) == 0:
         raise VoxfuseError(f"{folder}: no colour frame has depth and a pose within {ASSOCIATION_TOLERANCE_S} s")
     base = next((v for k, v in INTRINSICS.items() if k in folder.name), DEFAULT_INTRINSICS)
-    images, depths = FrameStack(len(keep), "image"), FrameStack(len(keep), "depth")
-    for i in keep:
-        img = read_rgb(rgb_files[i])
-        depth = read_depth(depth_files[d_idx[i]], TUM_DEPTH_METRES_PER_UNIT)
+    return TumFrames([rgb_files[i] for i in keep], rgb_t[keep], [depth_files[d_idx[i]] for i in keep],
+                     depth_t[d_idx[keep]], ground_truth_at(rgb_t[keep], gt_t, gt_pose), base, len(rgb_t))
+
+
+def load_tum_rgbd(folder: Path, downscale: int = 1) -> Capture:
+    folder = Path(folder)
+    frames = associate_tum(folder)
+    n = len(frames.rgb_files)
+    images, depths = FrameStack(n, "image"), FrameStack(n, "depth")
+    for rgb_file, depth_file in zip(frames.rgb_files, frames.depth_files):
+        img = read_rgb(rgb_file)
+        depth = read_depth(depth_file, TUM_DEPTH_METRES_PER_UNIT)
         if depth.shape != img.shape[:2]:
-            raise VoxfuseError(f"{depth_files[d_idx[i]]}: depth is {depth.shape[::-1]} but {rgb_files[i].name} is {img.shape[1::-1]}")
-        images.append(downscale_image(img, downscale), rgb_files[i])
-        depths.append(downscale_depth(depth, downscale), depth_files[d_idx[i]])
+            raise VoxfuseError(f"{depth_file}: depth is {depth.shape[::-1]} but {rgb_file.name} is {img.shape[1::-1]}")
+        images.append(downscale_image(img, downscale), rgb_file)
+        depths.append(downscale_depth(depth, downscale), depth_file)
     imu = read_tum_accelerometer(folder / "accelerometer.txt") if (folder / "accelerometer.txt").is_file() else None
-    n = len(keep)
     return Capture(
         images=images.array(),
-        intrinsics=np.tile(scale_intrinsics(base, downscale), (n, 1)),
-        world_from_cam=ground_truth_at(rgb_t[keep], gt_t, gt_pose),
+        intrinsics=np.tile(scale_intrinsics(frames.intrinsics, downscale), (n, 1)),
+        world_from_cam=frames.world_from_cam,
         depths=depths.array(),
-        timestamps=rgb_t[keep],
+        timestamps=frames.rgb_times,
         splits=holdout_splits(n),
-        frame_names=[rgb_files[i].stem for i in keep],
-        source=f"tum:{folder} ({len(rgb_t) - n} of {len(rgb_t)} colour frames without depth or pose skipped)",
+        frame_names=[f.stem for f in frames.rgb_files],
+        source=f"tum:{folder} ({frames.n_listed - n} of {frames.n_listed} colour frames without depth or pose skipped)",
         imu=imu,
-        depth_timestamps=depth_t[d_idx[keep]],
+        depth_timestamps=frames.depth_times,
     ).validate()

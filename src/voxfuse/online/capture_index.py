@@ -27,8 +27,7 @@ from ..io.images import downscale_depth, downscale_image, read_depth, read_mask,
 from ..io.nerfstudio import DISTORTION_KEYS, _intrinsics
 from ..io.posed_transforms import SourceFiles
 from ..io.sevenscenes import DEFAULT_K, _read_matrix
-from ..io.tum import (ASSOCIATION_TOLERANCE_S, DEFAULT_INTRINSICS, INTRINSICS, TUM_DEPTH_METRES_PER_UNIT, _file_list,
-                      _nearest, read_tum_accelerometer, read_tum_trajectory)
+from ..io.tum import TUM_DEPTH_METRES_PER_UNIT, associate_tum, read_tum_accelerometer
 from ..types import ImuSamples
 
 
@@ -235,21 +234,13 @@ def _seven_scenes(folder: Path, downscale: int) -> CaptureIndex:
 
 
 def _tum(folder: Path, downscale: int) -> CaptureIndex:
-    rgb_t, rgb_files = _file_list(folder, "rgb.txt")
-    depth_t, depth_files = _file_list(folder, "depth.txt")
-    gt_t, gt_pose = read_tum_trajectory(folder / "groundtruth.txt")
-    d_idx, d_gap = _nearest(rgb_t, depth_t)
-    p_idx, p_gap = _nearest(rgb_t, gt_t)
-    keep = np.flatnonzero((d_gap <= ASSOCIATION_TOLERANCE_S) & (p_gap <= ASSOCIATION_TOLERANCE_S))
-    if len(keep) == 0:
-        raise VoxfuseError(f"{folder}: no colour frame has depth and a pose within {ASSOCIATION_TOLERANCE_S} s")
-    base = next((v for k, v in INTRINSICS.items() if k in folder.name), DEFAULT_INTRINSICS)
-    n = len(keep)
+    frames = associate_tum(folder)
+    n = len(frames.rgb_files)
     imu = read_tum_accelerometer(folder / "accelerometer.txt") if (folder / "accelerometer.txt").is_file() else None
-    return CaptureIndex(folder, "tum", downscale, [rgb_files[i].stem for i in keep],
-                        [FrameFiles(rgb_files[i], depth_files[d_idx[i]]) for i in keep], gt_pose[p_idx[keep]],
-                        np.tile(scale_intrinsics(base, downscale), (n, 1)), _image_size(rgb_files[keep[0]]),
-                        holdout_splits(n), rgb_t[keep], depth_scale=TUM_DEPTH_METRES_PER_UNIT, imu=imu)
+    return CaptureIndex(folder, "tum", downscale, [f.stem for f in frames.rgb_files],
+                        [FrameFiles(r, d) for r, d in zip(frames.rgb_files, frames.depth_files)], frames.world_from_cam,
+                        np.tile(scale_intrinsics(frames.intrinsics, downscale), (n, 1)), _image_size(frames.rgb_files[0]),
+                        holdout_splits(n), frames.rgb_times, depth_scale=TUM_DEPTH_METRES_PER_UNIT, imu=imu)
 
 
 def _blender(folder: Path, downscale: int) -> CaptureIndex:
