@@ -71,7 +71,8 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("--depth-max", type=options.positive(), default=od.depth_max, metavar="M", help="ignore depth beyond this (m)")
     p.add_argument("--reference", choices=REFERENCES, default=d.reference,
                    help="what each frame aligns to: model (the TSDF ray-cast at the keyframe), previous (the TSDF "
-                   "ray-cast at the previous frame's pose, every frame: slower, usually more accurate), keyframe "
+                   "ray-cast at the previous frame's pose, every frame: half the speed; better on a room, worse on a small "
+                   "object without IMU), keyframe "
                    "(the keyframe's own RGB-D image)")
     p.add_argument("--integrate-all", action="store_true",
                    help="fuse every tracked frame into the model, not only keyframes (slower, slightly more accurate)")

@@ -4,8 +4,8 @@ units of 1/5000 m). Each colour frame is associated with the nearest depth frame
 the capture's ``depth_timestamps``) and with ground truth within ``ASSOCIATION_TOLERANCE_S``; frames
 without both are skipped and counted in the capture's source note. The ground-truth pose is
 interpolated to the colour frame's time between the two motion-capture samples around it (when both
-are within the tolerance; else the nearest sample). Intrinsics: the published values of freiburg1/2/3 when the folder
-name says which, else the ROS defaults (525, 525, 319.5, 239.5)."""
+are within the tolerance; else the nearest sample). Intrinsics: the published values of
+freiburg1/2/3 when the folder name says which, else the ROS defaults (525, 525, 319.5, 239.5)."""
 
 from __future__ import annotations
 

@@ -60,8 +60,8 @@ from ..errors import VoxfuseError
 from ..sensors.imu import integrate_gyro
 from ..types import Capture, ImuSamples
 from . import imu as imu_lib
-from .timing import distinct_depth_maps, poses_at_colour_times
 from .odometry import LocalModel, OdometryConfig, align, compile_information_kernel, count_valid_depth, rgbd_image
+from .timing import distinct_depth_maps, poses_at_colour_times
 
 STATUSES = ("tracked", "imu-only", "lost")
 REFERENCES = ("model", "previous", "keyframe")
@@ -456,16 +456,17 @@ def _track_at_depth_times(capture: Capture, cfg: TrackerConfig, use_imu: bool, f
     measured, owner = distinct_depth_maps(depth_t)
     sub = dataclasses.replace(capture.subset(measured), timestamps=depth_t[measured], depth_timestamps=None)
     result = track(sub, cfg, use_imu, None, first, progress)
-    if progress and len(measured) < capture.n_frames:
+    if progress and len(measured) < capture.n_frames:  # the frames that shared a depth map
         progress(capture.n_frames - len(measured))
     poses = poses_at_colour_times(sub.timestamps, result.world_from_cam, colour_t)
-    names = capture.frame_names if len(capture.frame_names) == capture.n_frames else [f"frame {k}" for k in range(capture.n_frames)]
+    n = capture.n_frames
+    names = capture.frame_names if len(capture.frame_names) == n else [f"frame {k}" for k in range(n)]
     frames = []
     for k, j in enumerate(owner):
         rec = dataclasses.replace(result.frames[j], index=k, name=names[k], timestamp=float(colour_t[k]))
         if measured[j] != k:
-            rec = dataclasses.replace(rec, keyframe=False, ms=0.0,
-                                      reason=(rec.reason + "; " if rec.reason else "") + f"depth map shared with frame {measured[j]}")
+            shared = f"depth map shared with frame {measured[j]}"
+            rec = dataclasses.replace(rec, keyframe=False, ms=0.0, reason=f"{rec.reason}; {shared}" if rec.reason else shared)
         frames.append(rec)
     return dataclasses.replace(result, world_from_cam=poses, timestamps=np.asarray(colour_t, np.float64), frames=frames)
 
