@@ -16,6 +16,7 @@ import open3d as o3d
 import pytest
 from gtsam.symbol_shorthand import X
 from scipy.spatial.transform import Rotation
+from test_io import write_tum
 
 from voxfuse.camera import look_at_pose, world_rays
 from voxfuse.cli.main import main
@@ -444,6 +445,15 @@ def test_cli_reports_lost_tracking_from_its_first_frame(capture, tmp_path, capsy
     assert len(times) == capture.n_frames - 3  # lost frames are not in the trajectory
     tracked = load_capture(out)
     assert 8 not in tracked.splits["test"] and 6 not in tracked.splits["train"]
+
+
+def test_cli_says_when_depth_maps_are_tracked_at_their_own_times(tmp_path, capsys):
+    folder = write_tum(tmp_path / "rgbd_dataset_freiburg1_xyz")  # depth maps 5 ms after their colour images
+    out = tmp_path / "track"
+    main(["track", str(folder), "--out", str(out), "--no-imu"])  # 8x6 pixels: every frame but the first is lost
+    note = "depth maps tracked at their own times (4 distinct for 4 frames, +5.0 ms from their colour image"
+    assert note in capsys.readouterr().out
+    assert json.loads((out / "track_status.json").read_text())["frame_times"].startswith(note)
 
 
 def test_cli_bad_extrinsic_file(capture, tmp_path, capsys):

@@ -34,6 +34,7 @@ from ..io.formats import detect_format
 from ..io.posed_transforms import source_files, write_posed_transforms
 from ..io.tum import write_tum_trajectory
 from ..poses.odometry import METHODS, OdometryConfig
+from ..poses.timing import distinct_depth_maps
 from ..poses.tracker import REFERENCES, TrackerConfig, TrackResult, track
 from . import options
 
@@ -117,6 +118,16 @@ def _imu_keys(capture_path: Path, fmt: str, result: TrackResult, capture) -> dic
     return keys
 
 
+def frame_times_note(capture) -> str:
+    """How the frames were timed, in words (for the summary and track_status.json)."""
+    if capture.depth_timestamps is None or capture.timestamps is None:
+        return "one time per frame"
+    offset_ms = 1000 * np.mean(capture.depth_timestamps - capture.timestamps)
+    distinct = len(distinct_depth_maps(capture.depth_timestamps)[0])
+    return (f"depth maps tracked at their own times ({distinct} distinct for {capture.n_frames} frames, "
+            f"{offset_ms:+.1f} ms from their colour image on average), poses given at the colour times")
+
+
 def write_outputs(out: Path, capture_path: Path, fmt: str, capture, result: TrackResult, downscale: int,
                   settings: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
@@ -134,6 +145,7 @@ def write_outputs(out: Path, capture_path: Path, fmt: str, capture, result: Trac
         "counts": result.counts(), "tracking_seconds": round(result.seconds, 3),
         "frames_per_second": round(n / result.seconds, 2) if result.seconds > 0 else None,
         "timings_s": result.timings, "voxel_size_m": result.voxel_size, "first_pose": result.first_pose, "imu": result.imu_used,
+        "frame_times": frame_times_note(capture),
         "gravity_world": None if result.gravity_world is None else np.asarray(result.gravity_world).tolist(),
         "gravity_source": result.gravity_source,
         "gyro_bias_rad_s": None if result.bias_gyro is None else result.bias_gyro.tolist(),
@@ -165,6 +177,8 @@ def run(args) -> int:
     print(f"tracked {counts['tracked']} / imu-only {counts['imu-only']} / lost {counts['lost']} of {n} frames "
           f"({capture.width}x{capture.height}, IMU: {result.imu_used}) at {n / result.seconds:.1f} frames/s; "
           f"{time.perf_counter() - t0:.1f} s with loading -> {args.out}/transforms.json, trajectory.txt, track_status.json")
+    if capture.depth_timestamps is not None:
+        print(frame_times_note(capture))
     stretches = result.lost_stretches()
     for first, last, why in stretches:
         name = result.frames[first].name
