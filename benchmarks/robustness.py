@@ -13,8 +13,9 @@ the camera, drawn anew for every frame: transient occluders, about 10 % of a fra
 a variant here); ``--lighting varying``; ``--distractor``. Each is fitted with ``voxfuse train
 --masks off --iters N`` (a depth camera gives no silhouettes; an iteration budget, so the figures
 do not depend on the machine's load) without and with the robust measures: ``--robust``
-(per-frame appearance + trimmed loss, at most 0.2 of a batch; training/robust.py), and the measure
-meant for the variant alone (``--appearance`` for lighting, ``--robust-trim 0.2`` for occluders and
+(per-frame appearance + trimmed loss, at most 0.2 of a batch, + transient pixels found from depth and
+left out; training/robust.py, training/transients.py), and the measures meant for the variant alone
+(``--appearance`` for lighting, ``--robust-trim 0.2`` and ``--drop-transients`` for occluders and
 the distractor). Scores: test PSNR on the clean held-out views (``voxfuse eval``) and F-score at
 1 % of the diagonal against the ground-truth mesh (``voxfuse eval-geometry``), with the drop against
 the clean capture fitted without robust measures. Target (issue 8): with the robust measures, each
@@ -41,9 +42,10 @@ from voxfuse.sim.meshes import ColoredMesh  # noqa: E402
 VARIANTS = {"clean": [], "occluders": ["--occluders", "3"], "lighting": ["--lighting", "varying"],
             "distractor": ["--distractor"]}
 #: The fits of each capture: name -> `voxfuse train` options.
-MEASURES = {"none": [], "robust": ["--robust"], "appearance": ["--appearance"], "trim": ["--robust-trim", "0.2"]}
-FITS = {"clean": ("none", "robust"), "occluders": ("none", "robust", "trim"), "lighting": ("none", "robust", "appearance"),
-        "distractor": ("none", "robust", "trim")}
+MEASURES = {"none": [], "robust": ["--robust"], "appearance": ["--appearance"], "trim": ["--robust-trim", "0.2"],
+            "drop": ["--drop-transients"]}
+FITS = {"clean": ("none", "robust"), "occluders": ("none", "robust", "trim", "drop"),
+        "lighting": ("none", "robust", "appearance"), "distractor": ("none", "robust", "trim", "drop")}
 TARGET_PSNR_DB, TARGET_FSCORE = 1.0, 0.03
 
 
@@ -66,10 +68,12 @@ def _placed(category: str, index: int, x: float, z: float, yaw_deg: float):
     return v, mesh.faces, mesh.vertex_colors
 
 
-def room_mesh() -> ColoredMesh:
+def room_mesh(first: int = 0) -> ColoredMesh:
     """A furnished corner of a room, 3.2 x 2.6 m: a chequered floor (0.4 m tiles), a striped back
     wall and a plain left wall, both 0.6 m high (cut away, so that the handheld orbit sees in), a
-    table with two chairs in front of it and a sofa against the back wall."""
+    table with two chairs in front of it and a sofa against the back wall: procedural furniture
+    ``first`` (table, sofa, first chair) and ``first + 1`` (second chair). The benchmark's room is
+    ``first = 0``; other values give validation rooms with other furniture."""
     checks = lambda v: np.where(((np.floor(v[:, 0] / 0.4) + np.floor(v[:, 2] / 0.4)) % 2 == 0)[:, None],  # noqa: E731
                                 [0.80, 0.72, 0.58], [0.45, 0.33, 0.22])
     stripes = lambda v: np.where((np.floor(v[:, 0] / 0.2) % 2 == 0)[:, None], [0.85, 0.85, 0.78], [0.62, 0.70, 0.78])  # noqa: E731
@@ -77,10 +81,10 @@ def room_mesh() -> ColoredMesh:
     parts = [_slab((-1.6, -0.06, -1.3), (1.6, 0.0, 1.3), checks),
              _slab((-1.6, 0.0, 1.22), (1.6, 0.6, 1.3), stripes),
              _slab((-1.6, 0.0, -1.3), (-1.52, 0.6, 1.22), plain),
-             _placed("table", 0, 0.1, -0.3, 0.0),
-             _placed("chair", 0, -0.3, -0.85, 180.0),
-             _placed("chair", 1, 0.5, -0.85, 180.0),
-             _placed("sofa", 0, 0.2, 0.75, 0.0)]
+             _placed("table", first, 0.1, -0.3, 0.0),
+             _placed("chair", first, -0.3, -0.85, 180.0),
+             _placed("chair", first + 1, 0.5, -0.85, 180.0),
+             _placed("sofa", first, 0.2, 0.75, 0.0)]
     offsets = np.cumsum([0] + [len(v) for v, _, _ in parts])
     return ColoredMesh(np.concatenate([v for v, _, _ in parts]), np.concatenate([f + o for (_, f, _), o in zip(parts, offsets)]),
                        np.concatenate([c for _, _, c in parts]))
@@ -107,7 +111,8 @@ def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
     s = json.loads((run / "train_summary.json").read_text())
     return {"psnr": round(m["psnr"], 3), "ssim": round(m["ssim"], 4), "fscore": round(g["fscore"], 4),
             "precision": round(g["precision"], 4), "recall": round(g["recall"], 4), "chamfer_l1": round(g["chamfer_l1"], 5),
-            "iterations": s["iterations"], "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"]}
+            "iterations": s["iterations"], "transient_pixel_share": s.get("transient_pixel_share"),
+            "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"]}
 
 
 def failure(run: Path, exc: SystemExit) -> str:

@@ -90,12 +90,17 @@ def add_parser(sub, name: str) -> None:
                    help="optimise a per-frame SE(3) correction of the training cameras with the field; writes "
                    "RUN/refined_transforms.json")
     p.add_argument("--robust", action="store_true",
-                   help="robust measures for changing lighting, occluders and moving objects: per-frame appearance "
-                   "and a trimmed photometric loss (--appearance, --robust-trim 0.2)")
+                   help="robust measures for changing lighting, occluders and moving objects: per-frame appearance, "
+                   "a trimmed photometric loss and, where the capture has depth, transient pixels left out "
+                   "(--appearance, --robust-trim 0.2, --drop-transients)")
     p.add_argument("--appearance", action="store_true", help="a per-frame affine colour map (lighting changes)")
     p.add_argument("--robust-trim", type=options.fraction(below_one=True), metavar="Q",
                    help="trimmed loss: from the last grid growth on, leave rays whose colour residual exceeds 3x the "
                    "batch median and 0.25 out of the loss, at most a fraction Q of each batch (0 = off)")
+    p.add_argument("--drop-transients", action="store_true",
+                   help="before the fit, find from depth the pixels of things that were there for one frame only (a "
+                   "hand, a person passing: points the other views see through or never see) and leave them out; "
+                   "needs depth maps")
     p.add_argument("--prior", metavar="PRIOR",
                    help="start from a learned prior's prediction from the training views instead of an empty grid: "
                    "'default' (the prior shipped in models/) or a prior file or `voxfuse prior train` folder; with "
@@ -140,6 +145,10 @@ def resolve_config(args) -> RunConfig:
         train["appearance"] = True
     if args.robust_trim is not None or args.robust:
         train["robust_trim"] = 0.2 if args.robust_trim is None else args.robust_trim
+    if args.drop_transients:
+        train["transients"] = "drop"
+    elif args.robust:
+        train["transients"] = "auto"
     if args.checkpoint_every is not None:
         train["checkpoint_every_s"] = args.checkpoint_every
     if args.prior is not None:
@@ -217,6 +226,7 @@ RUN_SHAPE = [
     ("--refine-poses", lambda a: a.refine_poses, lambda c: c.train.refine_poses),
     ("--appearance", lambda a: a.appearance or a.robust, lambda c: c.train.appearance),
     ("--robust-trim", lambda a: a.robust_trim is not None or a.robust, lambda c: c.train.robust_trim),
+    ("--drop-transients", lambda a: a.drop_transients or a.robust, lambda c: c.train.transients),
     ("--prior", lambda a: a.prior, lambda c: c.train.prior),
 ]
 

@@ -97,6 +97,9 @@ class TrainConfig:
     appearance: bool = False
     lr_appearance: float = 5e-3
     robust_trim: float = 0.0
+    # Transient pixels (training/transients.py): found from depth before the fit and left out of it.
+    # keep | drop | auto (drop where the capture has depth; what --robust sets).
+    transients: str = "keep"
     refine_poses: bool = False
     lr_poses: float = 2e-3
     pose_warmup_iters: int = 25

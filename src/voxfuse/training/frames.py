@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..camera import camera_dirs
+from ..errors import VoxfuseError
 from ..types import Capture, Rays
 
 
@@ -41,7 +42,8 @@ class TrainFrames:
     in the camera (one frame's, viewed F times, when all frames share one camera); rgb ``[F, H*W,
     3]``; depth ``[F, H*W]`` z-depth (0 = invalid) or None; mask ``[F, H*W]`` bool or None;
     world_from_cam: the given poses ``[F, 4, 4]`` (float64 numpy); image_size: ``(H, W)`` when the
-    rows are whole images (what :meth:`pooled` needs), else None.
+    rows are whole images (what :meth:`pooled` needs), else None; keep: ``[F, H*W]`` bool, the
+    pixels batches are drawn from (False: left out of every term, e.g. transients), or None (all).
     """
 
     frame_ids: np.ndarray
@@ -51,10 +53,14 @@ class TrainFrames:
     mask: torch.Tensor | None
     world_from_cam: np.ndarray
     image_size: tuple[int, int] | None = None
+    keep: torch.Tensor | None = None
+    _kept_flat: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
     _pooled: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # factor -> TrainFrames
 
     @classmethod
-    def from_capture(cls, capture: Capture, indices, use_masks: bool = True) -> "TrainFrames":
+    def from_capture(cls, capture: Capture, indices, use_masks: bool = True, keep: np.ndarray | None = None) -> "TrainFrames":
+        """The frames ``indices`` of ``capture``; ``keep`` ``[len(indices), H, W]`` bool or None (the
+        class docstring)."""
         idx = np.asarray(indices, np.int64)
         h, w = capture.height, capture.width
         dist = capture.distortion
@@ -73,8 +79,9 @@ class TrainFrames:
         mask = None
         if use_masks and capture.masks is not None:
             mask = torch.from_numpy(np.ascontiguousarray(capture.masks[pick].reshape(len(idx), -1)))
+        kept = None if keep is None else torch.from_numpy(np.ascontiguousarray(keep.reshape(len(idx), -1), bool))
         return cls(idx, dirs_cam, _tensor(capture.images[pick].reshape(len(idx), -1, 3)), depth, mask,
-                   np.asarray(capture.world_from_cam[idx], np.float64), (h, w))
+                   np.asarray(capture.world_from_cam[idx], np.float64), (h, w), kept)
 
     @property
     def n_frames(self) -> int:
@@ -86,6 +93,17 @@ class TrainFrames:
 
     def __len__(self) -> int:
         return self.n_frames * self.pixels_per_frame
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` flat pixel indices (``row * pixels_per_frame + pixel``), uniform over the kept pixels."""
+        if self.keep is None:
+            return rng.integers(0, len(self), n)
+        if self._kept_flat is None:
+            self._kept_flat = torch.nonzero(self.keep.reshape(-1)).squeeze(1).numpy()
+            if len(self._kept_flat) == 0:
+                raise VoxfuseError(f"all {len(self)} training pixels ({self.image_size} images) were left out as "
+                                   "transient: nothing to fit")
+        return self._kept_flat[rng.integers(0, len(self._kept_flat), n)]
 
     def rays(self, rows: torch.Tensor, pixels: torch.Tensor, world_from_cam: torch.Tensor) -> Rays:
         """Rays of pixels ``pixels`` of rows ``rows`` (both ``[n_rays]`` int64) seen from
@@ -109,7 +127,8 @@ class TrainFrames:
         sensor would record). Direction: the block's mean of ``d / d_z`` (the image-plane point
         ``(x, y, 1)``, linear in the pixel for a pinhole, so this is exactly the ray through the
         block's centre), normalised. Depth: the mean where every pixel of the block is valid and
-        ``max <= 1.05 min`` (no depth edge inside), else 0 (invalid). Mask: the block's majority.
+        ``max <= 1.05 min`` (no depth edge inside), else 0 (invalid). Mask: the block's majority. Keep:
+        a block is kept when all its pixels are.
         Rows and columns past a multiple of ``factor`` are left out."""
         if factor == 1:
             return self
@@ -139,4 +158,5 @@ class TrainFrames:
             depth = torch.where((lo > 0) & (hi <= 1.05 * lo), d.mean(dim=2), torch.zeros_like(lo))
         mask = None if self.mask is None else blocks(self.mask).float().mean(dim=2) >= 0.5
         rgb = blocks(self.rgb).mean(dim=2)
-        return TrainFrames(self.frame_ids, dirs, rgb, depth, mask, self.world_from_cam, (hk, wk))
+        keep = None if self.keep is None else blocks(self.keep).all(dim=2)
+        return TrainFrames(self.frame_ids, dirs, rgb, depth, mask, self.world_from_cam, (hk, wk), keep)

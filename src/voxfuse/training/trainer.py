@@ -42,6 +42,7 @@ from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entrop
 from .optim import SparseGridAdam
 from .pose_refinement import GyroPrior, PoseCorrections
 from .robust import FrameAppearance, inlier_rays, trim_in_effect, trimmed_photometric_loss
+from .transients import without_transients
 from .smoothness import smooth_touched
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
@@ -94,6 +95,16 @@ def use_masks(capture: Capture, cfg: RunConfig) -> bool:
     if mode == "on" and capture.masks is None:
         raise VoxfuseError(f"{capture.source}: --masks on, but the capture has no object masks (nerfstudio mask_path)")
     return mode != "off" and capture.masks is not None and cfg.train.mask_weight > 0
+
+
+def transients_removed(capture: Capture, cfg: RunConfig) -> tuple[Capture, np.ndarray | None]:
+    """The capture a fit sees and the keep mask of its training frames: with ``transients`` "drop"
+    (or "auto" on a capture with depth) the transient pixels (training/transients.py) lose their
+    depth and are left out of the batches; else the capture as it is and None."""
+    mode = cfg.train.transients
+    if mode == "keep" or (mode == "auto" and capture.depths is None):
+        return capture, None
+    return without_transients(capture, capture.splits["train"])
 
 
 def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = None) -> TrainState:
@@ -337,7 +348,7 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     """One iteration; returns (loss, photometric MSE)."""
     t = cfg.train
     scene = state.scene
-    flat = state.rng.integers(0, len(data), t.batch_rays)
+    flat = data.sample(state.rng, t.batch_rays)
     offsets = state.rng.random(t.batch_rays)
     rows = torch.from_numpy(flat // data.pixels_per_frame)
     pixels = torch.from_numpy(flat % data.pixels_per_frame)
@@ -440,7 +451,7 @@ def collapse_check(state: TrainState, data: TrainFrames) -> dict:
     colour (by 0.5 dB), has collapsed; the returned dict says so (``collapsed``) and why.
     """
     rng = np.random.default_rng(1)
-    flat = rng.integers(0, len(data), min(COLLAPSE_CHECK_RAYS, len(data)))
+    flat = data.sample(rng, min(COLLAPSE_CHECK_RAYS, len(data)))
     rows, pixels = torch.from_numpy(flat // data.pixels_per_frame), torch.from_numpy(flat % data.pixels_per_frame)
     with torch.no_grad():
         rays = data.rays(rows, pixels, current_poses(state, data))
@@ -482,7 +493,8 @@ def fit(
     from_prior = prior_start(capture, cfg) if cfg.train.prior and not resume_from else None
     prior_seconds = time.perf_counter() - fit0
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg))
+    capture, keep = transients_removed(capture, cfg)
+    data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg), keep)
     fits_depth = data.depth is not None and cfg.train.depth_weight > 0
     loop_cfg = epoch_capped(growth_schedule(cfg, len(data), fits_depth), len(data))  # what the loop runs; checkpoints keep the user's cfg
     compile_seconds = compile_kernels(capture, cfg)
@@ -563,6 +575,7 @@ def fit(
         "voxel_size": state.scene.field.voxel_size,
         "bounds": [state.scene.field.lo.tolist(), state.scene.field.hi.tolist()],
         "n_train_frames": int(len(capture.splits["train"])),
+        "transient_pixel_share": None if keep is None else round(1.0 - float(keep.mean()), 4),
         "growths": state.grown,
         "setup_seconds": round(setup_seconds, 2),
         "compile_seconds": round(compile_seconds, 2),
