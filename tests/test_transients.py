@@ -90,3 +90,12 @@ def test_dropping_transients_needs_depth(tmp_path, tiny_capture):
     cfg.train = dataclasses.replace(cfg.train, iters=5, transients="drop")
     with pytest.raises(VoxfuseError, match="no depth maps"):
         trainer.fit(dataclasses.replace(tiny_capture, depths=None), cfg, tmp_path / "run", show_progress=False)
+
+
+def test_cli_says_how_many_pixels_it_left_out(nerfstudio_dir, tmp_path, capsys):
+    from voxfuse.cli.main import main
+
+    code = main(["train", str(nerfstudio_dir), "--out", str(tmp_path / "run"), "--preset", "tiny", "--iters", "5",
+                 "--drop-transients", "--quiet"])
+    assert code in (0, 3)  # 5 iterations may end with a field reported as collapsed (exit 3)
+    assert "% of the training pixels left out as transient" in capsys.readouterr().out

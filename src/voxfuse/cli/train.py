@@ -289,9 +289,11 @@ def run(args) -> int:
         return 130
     for note in summary["warnings"]:
         print(f"warning: {note}", file=sys.stderr)
+    transients = summary["transient_pixel_share"]
+    left_out = "" if transients is None else f"; {100 * transients:.1f} % of the training pixels left out as transient"
     print(f"trained {summary['iterations']} iterations in {summary['loop_seconds']:.1f} s (+ {summary['compile_seconds']:.1f} s "
-          f"compiling, {summary['wall_seconds']:.1f} s in all), train PSNR {summary['train_psnr']} dB; grid {summary['grid_shape']}; "
-          f"run in {args.out} (summary: train_summary.json)")
+          f"compiling, {summary['wall_seconds']:.1f} s in all), train PSNR {summary['train_psnr']} dB; grid {summary['grid_shape']}"
+          f"{left_out}; run in {args.out} (summary: train_summary.json)")
     if live is not None:
         live.wait()
     return 3 if summary["health"]["collapsed"] else 0
