@@ -42,8 +42,8 @@ from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entrop
 from .optim import SparseGridAdam
 from .pose_refinement import GyroPrior, PoseCorrections
 from .robust import FrameAppearance, inlier_rays, trim_in_effect, trimmed_photometric_loss
-from .transients import without_transients
 from .smoothness import smooth_touched
+from .transients import without_transients
 
 BORDER_VOXELS = 2  # padding kept around the occupied region when the box is tightened
 MIN_OCCUPIED_CELLS = 27  # fewer occupied cells than this at a growth: the box is kept, not tightened
@@ -102,6 +102,8 @@ def transients_removed(capture: Capture, cfg: RunConfig) -> tuple[Capture, np.nd
     (or "auto" on a capture with depth) the transient pixels (training/transients.py) lose their
     depth and are left out of the batches; else the capture as it is and None."""
     mode = cfg.train.transients
+    if mode not in ("keep", "drop", "auto"):
+        raise VoxfuseError(f"transients must be keep, drop or auto, not {mode!r}")
     if mode == "keep" or (mode == "auto" and capture.depths is None):
         return capture, None
     return without_transients(capture, capture.splits["train"])
@@ -490,10 +492,12 @@ def fit(
     fit0 = time.perf_counter()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    capture, keep = transients_removed(capture, cfg)  # before the prior sees the views
+    prior0 = time.perf_counter()
+    transient_seconds = prior0 - fit0
     from_prior = prior_start(capture, cfg) if cfg.train.prior and not resume_from else None
-    prior_seconds = time.perf_counter() - fit0
+    prior_seconds = time.perf_counter() - prior0
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    capture, keep = transients_removed(capture, cfg)
     data = TrainFrames.from_capture(capture, capture.splits["train"], use_masks(capture, cfg), keep)
     fits_depth = data.depth is not None and cfg.train.depth_weight > 0
     loop_cfg = epoch_capped(growth_schedule(cfg, len(data), fits_depth), len(data))  # what the loop runs; checkpoints keep the user's cfg
@@ -576,6 +580,7 @@ def fit(
         "bounds": [state.scene.field.lo.tolist(), state.scene.field.hi.tolist()],
         "n_train_frames": int(len(capture.splits["train"])),
         "transient_pixel_share": None if keep is None else round(1.0 - float(keep.mean()), 4),
+        "transient_seconds": None if keep is None else round(transient_seconds, 2),
         "growths": state.grown,
         "setup_seconds": round(setup_seconds, 2),
         "compile_seconds": round(compile_seconds, 2),
