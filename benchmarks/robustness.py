@@ -143,6 +143,8 @@ def summary(rows: list[dict]) -> list[dict]:
     out = []
     for variant, measures in FITS.items():
         for measure in measures:
+            if not any(r["variant"] == variant and r["measure"] == measure for r in rows):
+                continue  # not run (--variants)
             sel = [r for r in rows if r["variant"] == variant and r["measure"] == measure and "psnr_drop" in r]
             entry = {"variant": variant, "measure": measure, "n": len(sel),
                      "collapsed": sum(1 for r in rows if r["variant"] == variant and r["measure"] == measure and "failed" in r)}
@@ -181,6 +183,9 @@ def main() -> None:
     p.add_argument("--views", type=int, default=40, help="frames per capture (every 8th is a test frame)")
     p.add_argument("--iters", type=int, default=300, help="iterations per fit")
     p.add_argument("--keep-checkpoints", action="store_true", help="keep each run's checkpoints (about 0.7 GB a run)")
+    p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS), help="the variants to run")
+    p.add_argument("--reuse", action="store_true",
+                   help="keep the captures and scored fits an earlier run of this command left in OUT (each fit's row.json)")
     p.add_argument("--table", action="store_true", help="only print the table of OUT/robustness.json again")
     args = p.parse_args()
     if args.table:
@@ -189,20 +194,28 @@ def main() -> None:
     work = args.out / "robustness"
     rows = []
     for scene, mesh in scenes(args.chairs, work).items():
-        for variant, options in VARIANTS.items():
+        for variant in args.variants:
             case = work / scene / variant
-            shutil.rmtree(case, ignore_errors=True)
             cap = case / "capture"
-            run_measured(["simulate", str(mesh), "--out", str(cap), "--views", str(args.views), "--size", "128",
-                          "--trajectory", "handheld", "--depth-noise", "kinect", "--seed", "0", "--clean-test", *options])
+            if not (args.reuse and (cap / "transforms.json").is_file()):
+                shutil.rmtree(case, ignore_errors=True)
+                run_measured(["simulate", str(mesh), "--out", str(cap), "--views", str(args.views), "--size", "128",
+                              "--trajectory", "handheld", "--depth-noise", "kinect", "--seed", "0", "--clean-test",
+                              *VARIANTS[variant]])
             for measure in FITS[variant]:
+                run = case / f"run_{measure}"
+                if args.reuse and (run / "row.json").is_file():
+                    rows.append(json.loads((run / "row.json").read_text()))
+                    continue
+                shutil.rmtree(run, ignore_errors=True)  # a fit an interrupted run left unscored
                 row = {"scene": scene, "variant": variant, "measure": measure}
                 try:
-                    row.update(fit_and_score(cap, case / f"run_{measure}", measure, args.iters))
+                    row.update(fit_and_score(cap, run, measure, args.iters))
                 except SystemExit as exc:  # a collapsed fit (exit 3) is a result: kept in the table
-                    row["failed"] = failure(case / f"run_{measure}", exc)
-                for checkpoint in [] if args.keep_checkpoints else (case / f"run_{measure}").glob("checkpoint*.pt"):
+                    row["failed"] = failure(run, exc)
+                for checkpoint in [] if args.keep_checkpoints else run.glob("checkpoint*.pt"):
                     checkpoint.unlink()  # 0.7 GB a run: the 44 fits would keep 28 GB
+                (run / "row.json").write_text(json.dumps(row))
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     rows = with_drops(rows)

@@ -15,29 +15,32 @@ with ``D_j`` ``j``'s depth map (0 = invalid, never evidence),
 * **seen through** when every valid depth of the 3x3 pixels around ``p`` is beyond ``(1 + m) z_j``
   (the window keeps a point at a depth edge from counting as seen through when it projects a
   pixel off its own surface);
-* **seen** when ``|D_j(p) - z_j| <= m z_j``;
+* **seen** when some valid depth of that window is within ``m z_j`` of ``z_j``;
 * otherwise hidden or outside ``j``'s view: no evidence.
 
 The pixel is transient when it is seen through by at least MIN_VOTES frames and by more frames than
 see it, or when at least MIN_LOOKS frames have it in view and none sees it (multi-view depth
 fusion's consistency check, as MVS fusion keeps a depth only where other views confirm it: a static
-surface is confirmed by its neighbours, a transient by none). Then the transient pixels' masks are
-dilated by DILATE pixels: depth sensors lose depth at a transient's edges, where its colour still is. The margin ``m`` is relative (the scene's units do not matter; Kinect-like noise grows with
-depth). Missing depth is no evidence either way: a pixel whose point projects only onto missing
-depth elsewhere (an occluder in front of a backdrop the sensor does not reach) stays in the fit,
-where the trimmed loss may still leave it out.
+surface is confirmed by its neighbours, a transient by none). The flags then spread over every
+depth-continuous surface of the frame (4-connected valid pixels whose depths differ by at most
+``m`` of the nearer) of which they hold at least half, and DILATE pixels beyond (3x3): depth
+sensors lose depth at a transient's edges, where its colour still is. The margin ``m`` is relative
+(the scene's units do not matter; Kinect-like noise grows with depth). Missing depth is no evidence
+either way: a pixel whose point projects only onto missing depth elsewhere (an occluder in front of
+a backdrop the sensor does not reach) is judged by the confirmation rule alone.
 
 Chosen on validation captures (ShapeNet chairs 341e24df and 341fcdd8 and a procedural room of other
 furniture than the robustness benchmark's, 40 views of 128x128, 3 transient occluders, Kinect
-noise; truth from the clean capture of the same seed; docs/validation.md): 32 neighbours and a
-1-pixel dilation find 91-92 % of the occluders' pixels with 99.9 % precision (16 neighbours and no
-confirmation rule: 2-3 %, as the chairs' backdrop has no depth).
+noise; truth from the clean capture of the same seed; docs/validation.md): these rules find
+95.4-95.8 % of the occluders' pixels at 99.7-99.8 % precision (16 neighbours and the seen-through
+rule alone: 2-3 %, as the chairs' backdrop has no depth; wider dilations lose backdrop pixels and
+fit worse).
 
 Worked example: a box 0.5 m in front of a camera 1.5 m from a wall. In a neighbour 10 cm to the
 side the box's point projects onto the wall at about ``z_j = 0.5`` m, where that camera measures
-1.5 m > 1.05 x 0.5: seen through; from every neighbour that sees the wall behind it, so with 16
-neighbours it is transient. A wall point from the first camera is seen at 1.5 m by the neighbours
-(agreeing within 5 %), hidden in the ones whose own transients cover it: never transient.
+1.5 m > 1.05 x 0.5: seen through, from every neighbour that sees the wall behind it: transient. A
+wall point from the first camera is seen at 1.5 m by the neighbours (agreeing within 5 %), hidden
+in the ones whose own transients cover it: never transient.
 """
 
 from __future__ import annotations
