@@ -332,6 +332,10 @@ class LocalModel:
         self.recent = recent
         self.n_integrated = 0
         self._rendered = False
+        # The ray cast's range map is the image downsampled by this factor (Open3D's default 8); an
+        # image smaller than it on a side would give an empty range map, and the ray cast then
+        # hung now and then (an 8x6 test capture, 1 run in 3).
+        self._range_map_factor = max(1, min(8, height, width))
 
     def integrate(self, image: o3d.t.geometry.RGBDImage, world_from_cam: np.ndarray) -> None:
         """Fuse one RGB-D frame at ``world_from_cam`` (Open3D takes ``cam_from_world``)."""
@@ -367,7 +371,7 @@ class LocalModel:
         for _ in range(1 if self._rendered else 2):
             out = self.grid.ray_cast(blocks, self.K, cam_from_world, self.width, self.height,
                                      ["depth", "color"] if self.with_color else ["depth"], 1.0, self.cfg.depth_min,
-                                     self.cfg.depth_max, 1.0, float(self.cfg.trunc_voxels), 8)
+                                     self.cfg.depth_max, 1.0, float(self.cfg.trunc_voxels), self._range_map_factor)
         self._rendered = True
         color = o3d.t.geometry.Image(out["color"]) if self.with_color else self._no_color
         return o3d.t.geometry.RGBDImage(color, o3d.t.geometry.Image(out["depth"]))
