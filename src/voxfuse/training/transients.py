@@ -127,9 +127,9 @@ def _whole_surfaces(found: np.ndarray, depth: np.ndarray, margin: float) -> np.n
     ids = np.arange(h * w).reshape(h, w)
     valid = depth > 0
     edges = []
-    for a, b in ((depth[:, :-1], depth[:, 1:]), (depth[:-1], depth[1:])):
+    for a, b, ia, ib in ((depth[:, :-1], depth[:, 1:], ids[:, :-1], ids[:, 1:]),  # horizontal neighbours
+                         (depth[:-1], depth[1:], ids[:-1], ids[1:])):  # vertical
         ok = (a > 0) & (b > 0) & (np.abs(a - b) <= margin * np.minimum(a, b))
-        ia, ib = (ids[:, :-1], ids[:, 1:]) if a.shape[1] == w - 1 else (ids[:-1], ids[1:])
         edges.append((ia[ok], ib[ok]))
     rows = np.concatenate([e[0] for e in edges])
     cols = np.concatenate([e[1] for e in edges])
