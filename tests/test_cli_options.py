@@ -34,6 +34,7 @@ RANGES = {
     ("train", "--depth-weight"): ">= 0",
     ("train", "--voxel-size"): "> 0",
     ("train", "--band-voxels"): ">= 0",  # 0: only the cells holding a depth point (or occupied)
+    ("train", "--appearance-codes"): "from 1 to 256",
     ("train", "--tv-density"): "0 <= x < 0.166667",
     ("train", "--tv-features"): "0 <= x < 0.166667",
     ("train", "--depth-seed"): "0 <= x < 1",

@@ -119,15 +119,23 @@ class FittedScene:
         """Field-frame points ``[..., 3]`` in world coordinates."""
         return points if self.world_from_field is None else transform_points(self.world_from_field, points)
 
-    def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None):
-        """Render one camera (``world_from_cam`` in the capture's world frame): rgb ``[H, W, 3]``,
-        z-depth ``[H, W]`` in world units (of the visible surface, ``sum w t / sum w`` converted to z;
-        0 where opacity < 0.5) and opacity ``[H, W]``."""
-        unit = 1.0  # field units per world unit
+    def camera_rays(self, intrinsics, world_from_cam, height: int, width: int, distortion=None) -> tuple[Rays, float]:
+        """The rays of one camera (``world_from_cam`` in the capture's world frame) in the field's
+        frame, row-major, and the field's units per world unit."""
+        unit = 1.0
         if self.world_from_field is not None:
             world_from_cam = move_cameras(np.linalg.inv(self.world_from_field), world_from_cam)
             unit = 1.0 / float(np.cbrt(np.linalg.det(self.world_from_field[:3, :3])))
-        rays = view_rays(intrinsics, world_from_cam, height, width, distortion)
+        return view_rays(intrinsics, world_from_cam, height, width, distortion), unit
+
+    def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None, code=None):
+        """Render one camera (``world_from_cam`` in the capture's world frame): rgb ``[H, W, 3]``,
+        z-depth ``[H, W]`` in world units (of the visible surface, ``sum w t / sum w`` converted to z;
+        0 where opacity < 0.5) and opacity ``[H, W]``. ``code``: the appearance code ``[D]`` to render
+        with (a field with appearance codes; None = code 0, the training frames' mean)."""
+        rays, unit = self.camera_rays(intrinsics, world_from_cam, height, width, distortion)
+        if code is not None:
+            rays.codes = torch.as_tensor(code, dtype=torch.float32).expand(len(rays), -1)
         out = self.render_rays(rays)
         opacity = out.opacity.numpy()
         t = out.depth.numpy() / np.maximum(opacity, 1e-6) / unit

@@ -174,18 +174,21 @@ class Rays:
     """A batch of unit-length rays in world space.
 
     origins, dirs: ``[n_rays, 3]``; dir_z_cam: ``[n_rays]`` the camera-frame z of each unit
-    direction (for :func:`voxfuse.conventions.z_from_t`).
+    direction (for :func:`voxfuse.conventions.z_from_t`); codes: ``[n_rays, D]`` the appearance
+    code each ray is seen with (its frame's, :class:`voxfuse.training.robust.FrameCodes`), or None
+    (code 0: the training frames' mean appearance).
     """
 
     origins: torch.Tensor
     dirs: torch.Tensor
     dir_z_cam: torch.Tensor
+    codes: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.origins.shape[0])
 
     def __getitem__(self, sl) -> "Rays":
-        return Rays(self.origins[sl], self.dirs[sl], self.dir_z_cam[sl])
+        return Rays(self.origins[sl], self.dirs[sl], self.dir_z_cam[sl], None if self.codes is None else self.codes[sl])
 
 
 @dataclass

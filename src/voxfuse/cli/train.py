@@ -94,6 +94,10 @@ def add_parser(sub, name: str) -> None:
                    "a trimmed photometric loss and, where the capture has depth, transient pixels left out "
                    "(--appearance, --robust-trim 0.2, --drop-transients)")
     p.add_argument("--appearance", action="store_true", help="a per-frame affine colour map (lighting changes)")
+    p.add_argument("--appearance-codes", type=options.count(1, 256), metavar="D",
+                   help="a learned code of D numbers per training frame that the colour decoder also takes "
+                   "(NeRF-W's appearance embedding: shading that changes with the light); held-out frames are "
+                   "rendered with the mean code, or `voxfuse eval --fit-appearance` fits one per test image")
     p.add_argument("--robust-trim", type=options.fraction(below_one=True), metavar="Q",
                    help="trimmed loss: from the last grid growth on, leave rays whose colour residual exceeds 3x the "
                    "batch median and 0.25 out of the loss, at most a fraction Q of each batch (0 = off)")
@@ -152,7 +156,7 @@ def resolve_config(args) -> RunConfig:
     if args.checkpoint_every is not None:
         train["checkpoint_every_s"] = args.checkpoint_every
     if args.prior is not None:
-        for option, value in (("--bbox", args.bbox), ("--depth-seed", args.depth_seed)):
+        for option, value in (("--bbox", args.bbox), ("--depth-seed", args.depth_seed), ("--appearance-codes", args.appearance_codes)):
             if value:
                 raise VoxfuseError(f"--prior {args.prior} and {option} {value}: the prior's prediction sets the "
                                    "starting grid and box; pass one or the other")
@@ -168,6 +172,8 @@ def resolve_config(args) -> RunConfig:
         grid["voxel_size"] = args.voxel_size
     if args.band_voxels is not None:
         grid["band_voxels"] = args.band_voxels
+    if args.appearance_codes is not None:
+        grid["appearance_code_size"] = args.appearance_codes
     if grid.get("kind", cfg.grid.kind) != "sparse" and (args.voxel_size is not None or args.band_voxels is not None):
         raise VoxfuseError("--voxel-size and --band-voxels set the sparse grid; add --grid sparse")
     cfg.grid = dataclasses.replace(cfg.grid, **grid)
@@ -194,11 +200,11 @@ def _capture_key(path: str) -> Path:
 
 
 def _preset_of(cfg: RunConfig) -> str:
-    own = dataclasses.replace(cfg.grid, **SPARSE_DEFAULTS)  # --grid, --voxel-size, --band-voxels are their own options
+    own = dataclasses.replace(cfg.grid, **OWN_GRID_OPTIONS)  # --grid, --voxel-size, --band-voxels, --appearance-codes
     return next((name for name in PRESETS if preset(name).grid == own), "a grid of no preset (e.g. a prior's)")
 
 
-SPARSE_DEFAULTS = {k: getattr(RunConfig().grid, k) for k in ("kind", "voxel_size", "band_voxels")}
+OWN_GRID_OPTIONS = {k: getattr(RunConfig().grid, k) for k in ("kind", "voxel_size", "band_voxels", "appearance_code_size")}
 
 
 #: What shapes a run, as (option, whether the user gave it, its value in a RunConfig): ``--resume``
@@ -225,6 +231,7 @@ RUN_SHAPE = [
     ("--masks", lambda a: a.masks, lambda c: c.train.masks),
     ("--refine-poses", lambda a: a.refine_poses, lambda c: c.train.refine_poses),
     ("--appearance", lambda a: a.appearance or a.robust, lambda c: c.train.appearance),
+    ("--appearance-codes", lambda a: a.appearance_codes is not None, lambda c: c.grid.appearance_code_size),
     ("--robust-trim", lambda a: a.robust_trim is not None or a.robust, lambda c: c.train.robust_trim),
     ("--drop-transients", lambda a: a.drop_transients or a.robust, lambda c: c.train.transients),
     ("--prior", lambda a: a.prior, lambda c: c.train.prior),

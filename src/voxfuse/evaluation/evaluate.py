@@ -13,26 +13,39 @@ from ..errors import VoxfuseError
 from ..io.images import write_png
 from ..runs import FittedScene, capture_of_run, load_run
 from ..types import Capture
+from .appearance_fit import code_size, left_half_code
 from .metrics import depth_metrics, image_metrics
 
 CONTACT_SHEET_ROWS = 6
 
 
-def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", progress: bool = False) -> dict:
+def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", progress: bool = False,
+                   fit_appearance: bool = False) -> dict:
     """Render every frame of ``split`` and return metrics (means plus per-image values) and the
-    renders, as ``(metrics, [(name, rgb, gt, z), ...])``."""
+    renders, as ``(metrics, [(name, rgb, gt, z), ...])``. ``fit_appearance``: NeRF-W's protocol
+    (:mod:`.appearance_fit`): each image's appearance code is fitted on its left half, and the
+    metrics and renders are of its right half."""
     per_image, renders = [], []
-    render_time = 0.0
+    render_time = fit_time = 0.0
     for i in tqdm(capture.splits[split], desc="eval", disable=not progress):
-        t0 = time.perf_counter()
         dist = None if capture.distortion is None else capture.distortion[i]
-        rgb, z, _ = scene.render_view(capture.intrinsics[i], capture.world_from_cam[i], capture.height, capture.width, dist)
+        gt, depth = capture.images[i], None if capture.depths is None else capture.depths[i]
+        code = None
+        if fit_appearance:
+            t0 = time.perf_counter()
+            code = left_half_code(scene, capture.intrinsics[i], capture.world_from_cam[i], gt, dist)
+            fit_time += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        rgb, z, _ = scene.render_view(capture.intrinsics[i], capture.world_from_cam[i], capture.height, capture.width, dist, code)
         render_time += time.perf_counter() - t0
-        m = {"name": capture.frame_names[i] if capture.frame_names else str(i), **image_metrics(rgb, capture.images[i])}
-        if capture.depths is not None:
-            m.update(depth_metrics(z, capture.depths[i]))
+        if fit_appearance:
+            right = np.s_[:, capture.width // 2 :]
+            rgb, z, gt, depth = rgb[right], z[right], gt[right], None if depth is None else depth[right]
+        m = {"name": capture.frame_names[i] if capture.frame_names else str(i), **image_metrics(rgb, gt)}
+        if depth is not None:
+            m.update(depth_metrics(z, depth))
         per_image.append(m)
-        renders.append((m["name"], rgb, capture.images[i], z))
+        renders.append((m["name"], rgb, gt, z))
     keys = [k for k in per_image[0] if k != "name"]
     means = {k: _mean_or_none([m[k] for m in per_image]) for k in keys}
     for m in per_image:
@@ -47,6 +60,10 @@ def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", pr
         "split": split,
         "per_image": per_image,
     }
+    if fit_appearance:
+        metrics["protocol"] = "appearance code fitted on each image's left half, scores of its right half (NeRF-W)"
+        metrics["appearance_codes"] = code_size(scene)
+        metrics["appearance_fit_seconds_per_image"] = fit_time / max(1, len(per_image))
     return metrics, renders
 
 
@@ -69,20 +86,21 @@ def contact_sheet(renders, path: Path, rows: int = CONTACT_SHEET_ROWS) -> None:
     write_png(path, np.concatenate(lines, axis=0))
 
 
-def evaluate_run(run_dir: Path, progress: bool = True, split: str = "test") -> dict:
+def evaluate_run(run_dir: Path, progress: bool = True, split: str = "test", fit_appearance: bool = False) -> dict:
     """Score a run on its capture's ``split``: RUN/metrics.json and RUN/contact_sheet.png for the
     test split, RUN/metrics_val.json and RUN/contact_sheet_val.png for the validation split (the
-    one settings are chosen on)."""
+    one settings are chosen on); with ``fit_appearance`` (:func:`evaluate_scene`) the names end in
+    ``_appearance_fit``."""
     run_dir = Path(run_dir)
     scene, cfg, state = load_run(run_dir)
     capture = capture_of_run(cfg)
     if split not in capture.splits or len(capture.splits[split]) == 0:
         hint = " (train with --val-every N to hold one out of the training frames)" if split == "val" else ""
         raise VoxfuseError(f"{capture.source}: no '{split}' frames{hint}")
-    metrics, renders = evaluate_scene(scene, capture, split, progress)
+    metrics, renders = evaluate_scene(scene, capture, split, progress, fit_appearance)
     metrics["train_seconds"] = float(state["seconds"])
     metrics["train_iterations"] = int(state["it"])
-    suffix = "" if split == "test" else f"_{split}"
+    suffix = ("" if split == "test" else f"_{split}") + ("_appearance_fit" if fit_appearance else "")
     (run_dir / f"metrics{suffix}.json").write_text(json.dumps(metrics, indent=2))
     contact_sheet(renders, run_dir / f"contact_sheet{suffix}.png")
     return metrics

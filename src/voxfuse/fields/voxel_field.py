@@ -55,6 +55,9 @@ class GridConfig:
     mlp_width: int = 64
     mlp_layers: int = 2  # hidden layers
     dir_freqs: int = 4
+    # Per-frame appearance codes (GLO / NeRF-W): the decoder's first layer also takes a code of this
+    # many numbers per ray (0 = none; training/robust.py FrameCodes, `train --appearance-codes D`).
+    appearance_code_size: int = 0
     # The grid after the last growth: "dense" (the box's n_voxels_end vertices) or "sparse" (the
     # adaptive grid, fields/sparse_field.py: vertices only within band_voxels cells of the surfaces
     # the depth measured, or of the previous grid's occupied cells without depth, at voxel_size
@@ -189,17 +192,19 @@ class VoxelField:
         """The density as :class:`DensityGrid` (a view, no copy) for the visibility-aware sampler."""
         return DensityGrid(self.density.numpy()[..., 0], self.lo, self.voxel_size, self.shift, self.density_unit)
 
-    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
+    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor,
+            ray_codes: torch.Tensor | None = None) -> torch.Tensor:
         """Colour in [0, 1] at ``[n, 3]`` points; point ``i`` is seen along the unit direction
-        ``ray_dirs[ray_ids[i]]`` (directions are per ray, ``[n_rays, 3]``) -> ``[n, 3]``."""
+        ``ray_dirs[ray_ids[i]]`` (directions are per ray, ``[n_rays, 3]``), with the appearance code
+        ``ray_codes[ray_ids[i]]`` (``[n_rays, D]``, or None: code 0) -> ``[n, 3]``."""
         sink = self.feature_sink if torch.is_grad_enabled() else None
         if not self.use_decoder:
             return torch.sigmoid(self._lookup(self.features, self._coords(positions), sink, channels=3))
         dir_enc = positional_encoding(ray_dirs, self.cfg.dir_freqs)
         if sink is None:
-            return self._rgb_no_grad(positions, dir_enc, ray_ids)
+            return self._rgb_no_grad(positions, dir_enc, ray_ids, ray_codes)
         feat = self._lookup(self.features, self._coords(positions), sink)
-        return torch.sigmoid(feat[:, :3] + self.mlp(feat, dir_enc, ray_ids))
+        return torch.sigmoid(feat[:, :3] + self.mlp(feat, dir_enc, ray_ids, ray_codes))
 
     def deferred_shading(self, rays, rows) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Deferred shading (SNeRG's deferred view-dependent term) of ``rays`` from the marcher's
@@ -221,7 +226,9 @@ class VoxelField:
                 if not self.use_decoder:
                     rgb[hit] = torch.sigmoid(f[:, :3])
                 else:
-                    rgb[hit] = torch.sigmoid(f[:, :3] + self.mlp(f, positional_encoding(rays.dirs[hit], self.cfg.dir_freqs)))
+                    codes = None if rays.codes is None else rays.codes[hit]
+                    rgb[hit] = torch.sigmoid(f[:, :3] + self.mlp(f, positional_encoding(rays.dirs[hit], self.cfg.dir_freqs),
+                                                                 ray_codes=codes))
         return rgb, opacity, torch.from_numpy(depth)
 
     def _deferred_sums(self, rows, origins, dirs, feat, opacity, depth) -> None:
@@ -229,7 +236,8 @@ class VoxelField:
         kernels.deferred_sums(rows.t, rows.alpha, rows.counts, origins, dirs, self.features.detach().numpy(),
                               self.lo, self.voxel_size, feat, opacity, depth)
 
-    def _rgb_no_grad(self, positions: torch.Tensor, dir_enc: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
+    def _rgb_no_grad(self, positions: torch.Tensor, dir_enc: torch.Tensor, ray_ids: torch.Tensor,
+                     ray_codes: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`rgb` without gradients: the feature lookup and the decoder's first layer in one
         kernel (:func:`~voxfuse.rendering.kernels.trilinear_linear_relu`), then its other layers
         (:meth:`ColorDecoder.tail_inference`)."""
@@ -239,7 +247,7 @@ class VoxelField:
         base = np.empty((n, 3), np.float32)
         self._lookup_linear_relu(
             coords, np.ascontiguousarray(first.weight.detach().numpy().T), first.bias.detach().numpy(),
-            np.ascontiguousarray(self.mlp.dir_in(dir_enc).numpy()), ray_ids.numpy(), h, base,
+            np.ascontiguousarray(self.mlp.ray_term(dir_enc, ray_codes).numpy()), ray_ids.numpy(), h, base,
         )
         h, rgb = torch.from_numpy(h), torch.from_numpy(base)
         for s in range(0, n, TAIL_CHUNK):  # cache-sized pieces: measured 1.3x faster than one piece
@@ -289,11 +297,12 @@ class VoxelField:
 
 
 class ColorDecoder(nn.Module):
-    """``MLP([f, gamma(d)])``: ReLU layers of ``width``, then 3 outputs (zero-initialised).
+    """``MLP([f, gamma(d), z])``: ReLU layers of ``width``, then 3 outputs (zero-initialised); ``z``
+    is the ray's appearance code (``code_size`` numbers, none when 0; NeRF-W's ``l^(a)``).
 
-    The first layer is split as ``W [f, gamma(d)] = W_f f + W_d gamma(d)``: the direction term is
-    computed once per ray and gathered per sample, the same result for much less work (a ray has
-    tens of samples).
+    The first layer is split as ``W [f, gamma(d), z] = W_f f + (W_d gamma(d) + W_z z)``: the ray
+    term in brackets is computed once per ray and gathered per sample, the same result for much
+    less work (a ray has tens of samples). A ray without a code takes ``z = 0``.
 
     ``inference_dtype``: the precision of the later layers in :meth:`tail_inference` (full-quality
     rendering without gradients); bfloat16 where :func:`bfloat16_is_fast`, else float32. Training
@@ -302,7 +311,7 @@ class ColorDecoder(nn.Module):
 
     inference_dtype: torch.dtype = torch.bfloat16 if bfloat16_is_fast() else torch.float32
 
-    def __init__(self, n_features: int, dir_size: int, width: int, layers: int, gen: torch.Generator):
+    def __init__(self, n_features: int, dir_size: int, width: int, layers: int, gen: torch.Generator, code_size: int = 0):
         super().__init__()
         self.feature_in = nn.Linear(n_features, width)
         self.dir_in = nn.Linear(dir_size, width, bias=False)
@@ -316,11 +325,26 @@ class ColorDecoder(nn.Module):
         self.out = nn.Linear(width, 3)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        self.code_in = None  # made last, so a decoder without codes draws the same initial weights
+        if code_size:
+            self.code_in = nn.Linear(code_size, width, bias=False)
+            nn.init.kaiming_uniform_(self.code_in.weight, a=math.sqrt(5), generator=gen)
 
-    def forward(self, feat: torch.Tensor, ray_dir_enc: torch.Tensor, ray_ids: torch.Tensor | None = None) -> torch.Tensor:
-        """Sample ``i`` is seen along ray ``ray_ids[i]``; without ``ray_ids`` sample ``i`` along ray ``i``."""
+    def ray_term(self, ray_dir_enc: torch.Tensor, ray_codes: torch.Tensor | None = None) -> torch.Tensor:
+        """``W_d gamma(d) + W_z z`` per ray ``[n_rays, width]`` (``W_z z`` left out without codes)."""
+        term = self.dir_in(ray_dir_enc)
+        if ray_codes is None:
+            return term
+        if self.code_in is None:
+            raise ValueError("appearance codes given to a decoder trained without them")
+        return term + self.code_in(ray_codes)
+
+    def forward(self, feat: torch.Tensor, ray_dir_enc: torch.Tensor, ray_ids: torch.Tensor | None = None,
+                ray_codes: torch.Tensor | None = None) -> torch.Tensor:
+        """Sample ``i`` is seen along ray ``ray_ids[i]`` (with code ``ray_codes[ray_ids[i]]``);
+        without ``ray_ids`` sample ``i`` along ray ``i``."""
         inplace = not torch.is_grad_enabled()
-        dir_term = self.dir_in(ray_dir_enc)
+        dir_term = self.ray_term(ray_dir_enc, ray_codes)
         if ray_ids is not None:
             dir_term = dir_term.index_select(0, ray_ids)
         h = torch.relu_(self.feature_in(feat).add_(dir_term)) if inplace else torch.relu(self.feature_in(feat) + dir_term)
@@ -349,4 +373,5 @@ class ColorDecoder(nn.Module):
 
 
 def make_decoder(cfg: GridConfig, gen: torch.Generator) -> ColorDecoder:
-    return ColorDecoder(cfg.n_features, encoded_size(3, cfg.dir_freqs), cfg.mlp_width, cfg.mlp_layers, gen)
+    return ColorDecoder(cfg.n_features, encoded_size(3, cfg.dir_freqs), cfg.mlp_width, cfg.mlp_layers, gen,
+                        cfg.appearance_code_size)

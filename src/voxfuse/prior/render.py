@@ -110,12 +110,15 @@ class GridField:
         raw = grid_lookup(self.density, self._coords(positions))[:, 0]
         return F.softplus(raw + self.shift) / self.density_unit
 
-    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor:
-        """Colour in [0, 1] at ``[n, 3]`` points seen along ``ray_dirs[ray_ids]`` -> ``[n, 3]``."""
+    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor,
+            ray_codes: torch.Tensor | None = None) -> torch.Tensor:
+        """Colour in [0, 1] at ``[n, 3]`` points seen along ``ray_dirs[ray_ids]`` (appearance codes
+        ``ray_codes[ray_ids]`` or None) -> ``[n, 3]``."""
         feat = grid_lookup(self.features, self._coords(positions))
         if not self.use_decoder:
             return torch.sigmoid(feat[:, :3])
-        return torch.sigmoid(feat[:, :3] + self.mlp(feat, positional_encoding(ray_dirs, self.cfg.dir_freqs), ray_ids))
+        enc = positional_encoding(ray_dirs, self.cfg.dir_freqs)
+        return torch.sigmoid(feat[:, :3] + self.mlp(feat, enc, ray_ids, ray_codes))
 
 
 @dataclass

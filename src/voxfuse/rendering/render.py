@@ -39,7 +39,8 @@ class RadianceField(Protocol):
 
     def density_grid(self) -> DensityGrid: ...
 
-    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor) -> torch.Tensor: ...
+    def rgb(self, positions: torch.Tensor, ray_dirs: torch.Tensor, ray_ids: torch.Tensor,
+            ray_codes: torch.Tensor | None = None) -> torch.Tensor: ...
 
     def deferred_shading(self, rays: Rays, rows: MarchRows) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]: ...
 
@@ -80,7 +81,7 @@ def render_rays(
     else:
         samples = march_rays(rays, field.lo, field.hi, occupancy, step, settings.near, settings.far, offsets, blocks)
     sigma = field.sigma(samples.positions)
-    rgb = field.rgb(samples.positions, rays.dirs, samples.ray_ids)
+    rgb = field.rgb(samples.positions, rays.dirs, samples.ray_ids, rays.codes)
     return composite(samples, sigma, rgb, background)
 
 
@@ -112,7 +113,7 @@ def render_chunked(
             elif settings.weight_threshold > 0:
                 samples, alpha = march_visible(*march, blocks=blocks)
                 w = weights_from_alphas(samples, alpha)
-                outs.append(accumulate(samples, w, field.rgb(samples.positions, part.dirs, samples.ray_ids), bg))
+                outs.append(accumulate(samples, w, field.rgb(samples.positions, part.dirs, samples.ray_ids, part.codes), bg))
             else:
                 outs.append(render_rays(field, part, occupancy, bg, settings, blocks=blocks))
     return RenderOutput(

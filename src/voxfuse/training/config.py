@@ -96,6 +96,7 @@ class TrainConfig:
     # batch, from the last growth on). Not yet tuned on a validation split.
     appearance: bool = False
     lr_appearance: float = 5e-3
+    lr_appearance_codes: float = 1e-2  # per-frame codes (GridConfig.appearance_code_size > 0)
     robust_trim: float = 0.0
     # Transient pixels (training/transients.py): found from depth before the fit and left out of it.
     # keep | drop | auto (drop where the capture has depth; what --robust sets).

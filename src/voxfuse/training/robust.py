@@ -14,6 +14,14 @@
   held-out frames are rendered with the identity, without any fitting on test frames (NeRF-W's
   protocol of fitting a code on half of each test image is not used). A small penalty
   ``w (|A_f - I|^2 + |b_f|^2)`` keeps each map near the identity.
+* **Per-frame appearance codes** (GLO / NeRF-W's ``l^(a)``, ``train --appearance-codes D``): each
+  training frame ``f`` has a learned code ``z_f`` of ``D`` numbers that the decoder's first layer
+  takes beside the features and the direction (:class:`~voxfuse.fields.voxel_field.ColorDecoder`),
+  so a frame's appearance may change with position and surface as a light's shading does, where the
+  affine map above changes every pixel of a frame alike. Codes start at 0 and are projected to a
+  mean of exactly 0 after every step (the same gauge: code 0 is the frames' average appearance,
+  what held-out frames are rendered with unless a code is fitted for them:
+  :mod:`voxfuse.evaluation.appearance_fit`, NeRF-W's protocol).
 * **Trimmed photometric loss** (RobustNeRF's trimmed estimator, without its spatial smoothing): a
   ray is an outlier when its RMS colour residual ``e = sqrt(mean_c (C - C_gt)^2)`` exceeds
   ``max(TRIM_MEDIAN_MULTIPLE * median(e), TRIM_FLOOR)`` over the batch; at most a fraction ``trim``
@@ -88,6 +96,37 @@ class FrameAppearance:
         self.optimiser.zero_grad(set_to_none=True)
         with torch.no_grad():
             self.params -= self.params.mean(0) - self._eye
+
+    def state(self) -> dict:
+        return {"params": self.params.detach().clone(), "optimiser": self.optimiser.state_dict()}
+
+
+class FrameCodes:
+    """Learnable appearance codes ``[F, D]`` of the training frames and their Adam optimiser; their
+    mean over the frames is kept at 0 (the gauge, see the module docstring)."""
+
+    def __init__(self, n_frames: int, size: int, lr: float, state: dict | None = None):
+        self.params = torch.zeros(n_frames, size, requires_grad=True)
+        self.lr = lr
+        self.optimiser = torch.optim.Adam([self.params], lr=lr)
+        if state is not None:
+            with torch.no_grad():
+                self.params.copy_(state["params"])
+            self.optimiser.load_state_dict(state["optimiser"])
+
+    def step(self, lr_scale: float) -> None:
+        """One Adam step on the gradient's part within the gauge (its mean over the frames removed:
+        Adam scales each number alone, so a gradient common to all frames would move every code
+        alike and the projection would undo the whole step), then the projection onto the gauge
+        (mean code 0)."""
+        for group in self.optimiser.param_groups:
+            group["lr"] = self.lr * lr_scale
+        if self.params.grad is not None:
+            self.params.grad -= self.params.grad.mean(0)
+        self.optimiser.step()
+        self.optimiser.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            self.params -= self.params.mean(0)
 
     def state(self) -> dict:
         return {"params": self.params.detach().clone(), "optimiser": self.optimiser.state_dict()}

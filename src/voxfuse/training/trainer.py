@@ -41,7 +41,7 @@ from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
 from .pose_refinement import GyroPrior, PoseCorrections
-from .robust import FrameAppearance, inlier_rays, trim_in_effect, trimmed_photometric_loss
+from .robust import FrameAppearance, FrameCodes, inlier_rays, trim_in_effect, trimmed_photometric_loss
 from .smoothness import smooth_touched
 from .transients import without_transients
 
@@ -69,6 +69,7 @@ class TrainState:
     it_at_growth: int = 0
     notes: list | None = None  # warnings found during the fit (kept in the summary)
     capture: Capture | None = None  # what the sparse grid allocates from (depth of the training frames)
+    codes: FrameCodes | None = None  # per-frame appearance codes (GridConfig.appearance_code_size > 0)
 
 
 def _dense_optimiser(cfg: RunConfig, field: VoxelField, bg: Background) -> torch.optim.Adam:
@@ -146,9 +147,15 @@ def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = N
         poses = PoseCorrections(capture.world_from_cam[train_idx], t.lr_poses, (field.lo + field.hi) / 2,
                                 gyro=GyroPrior.from_capture(capture, train_idx), start_iter=t.pose_warmup_iters)
     appearance = FrameAppearance(len(train_idx), t.lr_appearance) if t.appearance else None
+    codes = _frame_codes(cfg, len(train_idx), None)
     return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(t.seed),
                       grown=0 if start is None else 1, history=[], poses=poses, appearance=appearance, notes=[],
-                      capture=capture)
+                      capture=capture, codes=codes)
+
+
+def _frame_codes(cfg: RunConfig, n_frames: int, saved: dict | None) -> FrameCodes | None:
+    size = cfg.grid.appearance_code_size
+    return FrameCodes(n_frames, size, cfg.train.lr_appearance_codes, saved) if size else None
 
 
 def prior_start(capture: Capture, cfg: RunConfig) -> VoxelField:
@@ -184,6 +191,7 @@ def state_dict(state: TrainState, cfg: RunConfig) -> dict:
         "notes": state.notes,
         "poses": None if state.poses is None else state.poses.state(),
         "appearance": None if state.appearance is None else state.appearance.state(),
+        "codes": None if state.codes is None else state.codes.state(),
         "world_from_field": s.world_from_field,
     }
 
@@ -209,7 +217,8 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
     if cfg.train.appearance:
         appearance = FrameAppearance(len(capture.splits["train"]), cfg.train.lr_appearance, saved.get("appearance"))
     return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
-                      poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []), capture)
+                      poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []), capture,
+                      _frame_codes(cfg, len(capture.splits["train"]), saved.get("codes")))
 
 
 def growth_schedule(cfg: RunConfig, n_rays: int, fits_depth: bool) -> RunConfig:
@@ -356,6 +365,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     pixels = torch.from_numpy(flat % data.pixels_per_frame)
     poses = current_poses(state, data)
     rays = data.rays(rows, pixels, poses)
+    if state.codes is not None:
+        rays.codes = state.codes.params[rows]
     rgb_gt, depth_gt, mask_gt = data.targets(rows, pixels)
     bg = scene.background.rgb(rays.dirs)
     out = render_rays(scene.field, rays, scene.occupancy, bg, scene.settings, offsets, scene.blocks())
@@ -399,6 +410,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
         state.poses.step(lr_scale)
     if state.appearance is not None:
         state.appearance.step(lr_scale)
+    if state.codes is not None:
+        state.codes.step(lr_scale)
     return float(loss.detach()), float(mse.detach())
 
 
@@ -457,6 +470,8 @@ def collapse_check(state: TrainState, data: TrainFrames) -> dict:
     rows, pixels = torch.from_numpy(flat // data.pixels_per_frame), torch.from_numpy(flat % data.pixels_per_frame)
     with torch.no_grad():
         rays = data.rays(rows, pixels, current_poses(state, data))
+        if state.codes is not None:
+            rays.codes = state.codes.params[rows].detach()
         out = state.scene.render_rays(rays)
         rgb_gt = data.targets(rows, pixels)[0]
         bg = state.scene.background.rgb(rays.dirs)
