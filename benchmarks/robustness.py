@@ -13,12 +13,15 @@ the camera, drawn anew for every frame: transient occluders, about 10 % of a fra
 a variant here); ``--lighting varying``; ``--distractor``. Each is fitted with ``voxfuse train
 --masks off --iters N`` (a depth camera gives no silhouettes; an iteration budget, so the figures
 do not depend on the machine's load) without and with the robust measures: ``--robust``
-(per-frame appearance + trimmed loss, at most 0.2 of a batch, + transient pixels found from depth and
-left out; training/robust.py, training/transients.py), and the measures meant for the variant alone
-(``--appearance`` for lighting, ``--robust-trim 0.2`` and ``--drop-transients`` for occluders and
+(per-frame appearance maps and codes + trimmed loss, at most 0.2 of a batch, + transient pixels found
+from depth and left out; training/robust.py, training/transients.py), and the measures meant for the
+variant alone (``--appearance`` and ``--appearance-codes 16`` for lighting, ``--robust-trim 0.2`` and ``--drop-transients`` for occluders and
 the distractor). Scores: test PSNR on the clean held-out views (``voxfuse eval``) and F-score at
 1 % of the diagonal against the ground-truth mesh (``voxfuse eval-geometry``), with the drop against
-the clean capture fitted without robust measures. Target (issue 8): with the robust measures, each
+the clean capture fitted without robust measures. The clean and lighting captures are also fitted
+with per-frame appearance codes (``--appearance-codes 16``) and scored by NeRF-W's protocol as well
+(``voxfuse eval --fit-appearance``: a code fitted on each test image's left half, its right half
+scored; a fit without codes is scored on the right halves alone), in a second table. Target (issue 8): with the robust measures, each
 variant within 1 dB PSNR and 0.03 F-score of the clean capture. Nothing is tuned here.
 """
 
@@ -43,9 +46,12 @@ VARIANTS = {"clean": [], "occluders": ["--occluders", "3"], "lighting": ["--ligh
             "distractor": ["--distractor"]}
 #: The fits of each capture: name -> `voxfuse train` options.
 MEASURES = {"none": [], "robust": ["--robust"], "appearance": ["--appearance"], "trim": ["--robust-trim", "0.2"],
-            "drop": ["--drop-transients"]}
-FITS = {"clean": ("none", "robust"), "occluders": ("none", "robust", "trim", "drop"),
-        "lighting": ("none", "robust", "appearance"), "distractor": ("none", "robust", "trim", "drop")}
+            "drop": ["--drop-transients"], "codes": ["--appearance-codes", "16"]}
+FITS = {"clean": ("none", "robust", "codes"), "occluders": ("none", "robust", "trim", "drop"),
+        "lighting": ("none", "robust", "appearance", "codes"), "distractor": ("none", "robust", "trim", "drop")}
+#: Variants also scored by NeRF-W's protocol (`voxfuse eval --fit-appearance`: each test image's
+#: appearance code fitted on its left half, its right half scored; nothing fitted without codes).
+HALF_PROTOCOL = ("clean", "lighting")
 TARGET_PSNR_DB, TARGET_FSCORE = 1.0, 0.03
 
 
@@ -101,10 +107,14 @@ def scenes(n_chairs: int, work: Path) -> dict[str, Path]:
     return out
 
 
-def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
+def fit_and_score(cap: Path, run: Path, measure: str, iters: int, half_protocol: bool) -> dict:
     train = run_measured(["train", str(cap), "--out", str(run), "--iters", str(iters), "--masks", "off", "--quiet",
                           *MEASURES[measure]])
     run_measured(["eval", str(run)])
+    half = {}
+    if half_protocol:
+        run_measured(["eval", str(run), "--fit-appearance"])
+        half = {"psnr_half": round(json.loads((run / "metrics_appearance_fit.json").read_text())["psnr"], 3)}
     run_measured(["eval-geometry", str(run), "--gt", str(cap)])
     m = json.loads((run / "metrics.json").read_text())
     g = json.loads((run / "geometry.json").read_text())
@@ -112,7 +122,7 @@ def fit_and_score(cap: Path, run: Path, measure: str, iters: int) -> dict:
     return {"psnr": round(m["psnr"], 3), "ssim": round(m["ssim"], 4), "fscore": round(g["fscore"], 4),
             "precision": round(g["precision"], 4), "recall": round(g["recall"], 4), "chamfer_l1": round(g["chamfer_l1"], 5),
             "iterations": s["iterations"], "transient_pixel_share": s.get("transient_pixel_share"),
-            "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"]}
+            "train_wall_s": train["wall_s"], "train_cpu_s": train["cpu_s"], **half}
 
 
 def failure(run: Path, exc: SystemExit) -> str:
@@ -134,6 +144,10 @@ def with_drops(rows: list[dict]) -> list[dict]:
         r["fscore_drop"] = round(c["fscore"] - r["fscore"], 4)
         if r["variant"] != "clean" and r["measure"] != "none":
             r["within_target"] = bool(r["psnr_drop"] <= TARGET_PSNR_DB and r["fscore_drop"] <= TARGET_FSCORE)
+        if "psnr_half" in r and "psnr_half" in c:
+            r["psnr_half_drop"] = round(c["psnr_half"] - r["psnr_half"], 3)
+            if r["variant"] != "clean" and r["measure"] != "none":
+                r["within_target_half"] = bool(r["psnr_half_drop"] <= TARGET_PSNR_DB and r["fscore_drop"] <= TARGET_FSCORE)
     return rows
 
 
@@ -152,6 +166,11 @@ def summary(rows: list[dict]) -> list[dict]:
                 entry.update({k: round(float(np.mean([r[k] for r in sel])), 4) for k in ("psnr", "fscore", "psnr_drop", "fscore_drop")})
             if variant != "clean" and measure != "none":
                 entry["within_target"] = sum(r["within_target"] for r in sel)
+            half = [r for r in sel if "psnr_half_drop" in r]
+            if half:
+                entry.update({k: round(float(np.mean([r[k] for r in half])), 4) for k in ("psnr_half", "psnr_half_drop")})
+                if variant != "clean" and measure != "none":
+                    entry["within_target_half"] = sum(r["within_target_half"] for r in half)
             out.append(entry)
     return out
 
@@ -176,6 +195,24 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def half_table(rows: list[dict]) -> str:
+    """The variants scored by NeRF-W's protocol (``HALF_PROTOCOL``): PSNR on the right halves of the
+    test images (codes fitted on their left halves) / F-score per scene, the mean PSNR drop against
+    the clean capture without measures scored alike, and in how many scenes the target is met."""
+    names = list(dict.fromkeys(r["scene"] for r in rows))
+    cell = {(r["scene"], r["variant"], r["measure"]): r for r in rows}
+    lines = ["| variant | measures | " + " | ".join(f"{n} right-half PSNR / F@1%" for n in names) +
+             " | mean PSNR drop (dB) | target met |", "|---|---|" + "---|" * len(names) + "---|---|"]
+    for e in summary(rows):
+        if "psnr_half" not in e:
+            continue
+        cells = [f"{cell[(n, e['variant'], e['measure'])]['psnr_half']:.2f} / {cell[(n, e['variant'], e['measure'])]['fscore']:.3f}"
+                 if "psnr_half" in cell.get((n, e["variant"], e["measure"]), {}) else "" for n in names]
+        met = f"{e['within_target_half']} of {e['n'] + e['collapsed']}" if "within_target_half" in e else ""
+        lines.append(f"| {e['variant']} | {e['measure']} | " + " | ".join(cells) + f" | {e['psnr_half_drop']:+.2f} | {met} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("bench_output"))
@@ -189,7 +226,8 @@ def main() -> None:
     p.add_argument("--table", action="store_true", help="only print the table of OUT/robustness.json again")
     args = p.parse_args()
     if args.table:
-        print(table(json.loads((args.out / "robustness.json").read_text())["rows"]))
+        rows = json.loads((args.out / "robustness.json").read_text())["rows"]
+        print(table(rows) + "\n\n" + half_table(rows))
         return
     work = args.out / "robustness"
     rows = []
@@ -210,7 +248,7 @@ def main() -> None:
                 shutil.rmtree(run, ignore_errors=True)  # a fit an interrupted run left unscored
                 row = {"scene": scene, "variant": variant, "measure": measure}
                 try:
-                    row.update(fit_and_score(cap, run, measure, args.iters))
+                    row.update(fit_and_score(cap, run, measure, args.iters, variant in HALF_PROTOCOL))
                 except SystemExit as exc:  # a collapsed fit (exit 3) is a result: kept in the table
                     row["failed"] = failure(run, exc)
                 for checkpoint in [] if args.keep_checkpoints else run.glob("checkpoint*.pt"):
@@ -219,7 +257,7 @@ def main() -> None:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     rows = with_drops(rows)
-    print(table(rows))
+    print(table(rows) + "\n\n" + half_table(rows))
     write_json(args.out / "robustness.json", {
         "benchmark": "robustness", "machine": machine(), "iters": args.iters, "views": args.views,
         "variants": VARIANTS, "measures": MEASURES, "targets": {"psnr_db": TARGET_PSNR_DB, "fscore": TARGET_FSCORE},

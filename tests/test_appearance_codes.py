@@ -212,3 +212,14 @@ def test_eval_fit_appearance_scores_right_halves(tmp_path, lit_capture, capsys):
 def test_appearance_codes_and_a_prior_are_refused(tmp_path, nerfstudio_dir, capsys):
     assert main(["train", str(nerfstudio_dir), "--out", str(tmp_path / "r"), "--prior", "default", "--appearance-codes", "4"]) != 0
     assert "--appearance-codes" in capsys.readouterr().err
+
+
+def test_robust_turns_the_codes_on_except_with_a_prior(nerfstudio_dir):
+    from voxfuse.cli.main import build_parser
+    from voxfuse.cli.train import ROBUST_CODES, resolve_config
+
+    def codes(*argv):
+        return resolve_config(build_parser().parse_args(["train", str(nerfstudio_dir), "--out", "r", *argv])).grid.appearance_code_size
+
+    assert codes() == 0 and codes("--robust") == ROBUST_CODES and codes("--robust", "--appearance-codes", "8") == 8
+    assert codes("--robust", "--prior", "default") == 0  # the prior's decoder takes no codes

@@ -18,6 +18,10 @@ from ..training.trainer import fit
 from . import options
 
 
+#: --robust's appearance codes: 16 numbers per frame (validation captures, docs/validation.md).
+ROBUST_CODES = 16
+
+
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
@@ -90,9 +94,9 @@ def add_parser(sub, name: str) -> None:
                    help="optimise a per-frame SE(3) correction of the training cameras with the field; writes "
                    "RUN/refined_transforms.json")
     p.add_argument("--robust", action="store_true",
-                   help="robust measures for changing lighting, occluders and moving objects: per-frame appearance, "
-                   "a trimmed photometric loss and, where the capture has depth, transient pixels left out "
-                   "(--appearance, --robust-trim 0.2, --drop-transients)")
+                   help="robust measures for changing lighting, occluders and moving objects: per-frame appearance "
+                   "maps and codes, a trimmed photometric loss and, where the capture has depth, transient pixels left "
+                   f"out (--appearance, --appearance-codes {ROBUST_CODES} but not with --prior, --robust-trim 0.2, --drop-transients)")
     p.add_argument("--appearance", action="store_true", help="a per-frame affine colour map (lighting changes)")
     p.add_argument("--appearance-codes", type=options.count(1, 256), metavar="D",
                    help="a learned code of D numbers per training frame that the colour decoder also takes "
@@ -174,6 +178,8 @@ def resolve_config(args) -> RunConfig:
         grid["band_voxels"] = args.band_voxels
     if args.appearance_codes is not None:
         grid["appearance_code_size"] = args.appearance_codes
+    elif args.robust and args.prior is None:  # a prior's decoder takes no codes
+        grid["appearance_code_size"] = ROBUST_CODES
     if grid.get("kind", cfg.grid.kind) != "sparse" and (args.voxel_size is not None or args.band_voxels is not None):
         raise VoxfuseError("--voxel-size and --band-voxels set the sparse grid; add --grid sparse")
     cfg.grid = dataclasses.replace(cfg.grid, **grid)
@@ -231,7 +237,8 @@ RUN_SHAPE = [
     ("--masks", lambda a: a.masks, lambda c: c.train.masks),
     ("--refine-poses", lambda a: a.refine_poses, lambda c: c.train.refine_poses),
     ("--appearance", lambda a: a.appearance or a.robust, lambda c: c.train.appearance),
-    ("--appearance-codes", lambda a: a.appearance_codes is not None, lambda c: c.grid.appearance_code_size),
+    ("--appearance-codes", lambda a: a.appearance_codes is not None or (a.robust and a.prior is None),
+     lambda c: c.grid.appearance_code_size),
     ("--robust-trim", lambda a: a.robust_trim is not None or a.robust, lambda c: c.train.robust_trim),
     ("--drop-transients", lambda a: a.drop_transients or a.robust, lambda c: c.train.transients),
     ("--prior", lambda a: a.prior, lambda c: c.train.prior),
