@@ -232,6 +232,31 @@ def test_model_render_matches_the_integrated_depth(capture):
     assert np.median(np.abs(first[both] - depth[both])) < 0.02  # pixels of 3 cm at 1.8 m
 
 
+def test_the_model_gives_back_a_slanted_plane_without_a_half_pixel_shift(monkeypatch):
+    # A plane at z = 1 + 1.5 x seen head-on (depth changes 1.5 z / f = 2.5 cm per pixel at z = 1):
+    # fused alone and ray-cast from its own pose it comes back to well under the 1.25 cm half a pixel
+    # of Open3D's truncating integrate would cost (Open3D issue #7580), which the plain matrix shows.
+    import voxfuse.poses.odometry as odometry
+    from voxfuse.camera import camera_dirs
+
+    width, height, f = 80, 60, 60.0
+    intr = np.array([f, f, width / 2, height / 2])
+    d = camera_dirs(intr, height, width)  # unit rays through the pixel centres
+    depth = (1.0 / (1.0 - 1.5 * d[..., 0] / d[..., 2])).astype(np.float32)  # z = 1 + 1.5 x along each ray
+    cfg = OdometryConfig(depth_max=3.0, voxel_size=0.005)
+    error = {}
+    for name, matrix in (("fixed", odometry.open3d_integrate_intrinsics), ("plain", odometry.open3d_intrinsics)):
+        monkeypatch.setattr(odometry, "open3d_integrate_intrinsics", matrix)
+        with _quiet():
+            model = LocalModel(intr, height, width, cfg)
+            model.integrate(rgbd_image(np.zeros((height, width, 3), np.float32), depth), np.eye(4))
+            cast = image_array(model.render(np.eye(4)).depth)
+        inner = (cast > 0) & (depth < 2.5)
+        inner[:4], inner[-4:], inner[:, :4], inner[:, -4:] = False, False, False, False
+        error[name] = float(np.median(cast[inner] - depth[inner]))
+    assert abs(error["fixed"]) < 0.004 and abs(error["plain"]) > 0.008, error
+
+
 def test_odometry_reports_too_few_valid_pixels(capture):
     cfg = OdometryConfig(depth_max=6.0)
     sparse = np.zeros_like(capture.depths[1])

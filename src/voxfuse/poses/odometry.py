@@ -77,6 +77,19 @@ def open3d_intrinsics(intrinsics) -> o3d.core.Tensor:
     return o3d.core.Tensor(np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]]), o3d.core.Dtype.Float64)
 
 
+def open3d_integrate_intrinsics(intrinsics) -> o3d.core.Tensor:
+    """The camera matrix for ``VoxelBlockGrid.integrate``: :func:`open3d_intrinsics` moved by +0.5 px.
+
+    Open3D's integrate projects a voxel to ``u`` and reads the depth at ``int(u)`` (truncation;
+    ``VoxelBlockGridImpl.h``, Open3D issue #7580), where its own ray cast, unprojection and odometry
+    put pixel ``i`` at ``u = i`` and round: depth pixel ``i`` lands on the voxels projecting into
+    ``[i, i + 1)``, half a pixel off. Moving the principal point by +0.5 px makes ``int(u + 0.5)``
+    the rounding those use, which is voxfuse's own ``(fx, fy, cx, cy)``.
+    """
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    return o3d.core.Tensor(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), o3d.core.Dtype.Float64)
+
+
 def rgbd_image(color: np.ndarray, depth: np.ndarray) -> o3d.t.geometry.RGBDImage:
     """Open3D RGB-D image from float ``[H, W, 3]`` colour in [0, 1] and z-depth ``[H, W]`` in metres."""
     return o3d.t.geometry.RGBDImage(
@@ -321,6 +334,7 @@ class LocalModel:
         self.cfg = cfg
         self.height, self.width = height, width
         self.K = open3d_intrinsics(intrinsics)
+        self.K_integrate = open3d_integrate_intrinsics(intrinsics)
         # Colour is fused only when the alignment uses it (point-to-plane does not: 30 % faster).
         self.with_color = cfg.method != "point-to-plane"
         attrs = (("tsdf", "weight", "color"), (_F32, _F32, _F32), ((1), (1), (3))) if self.with_color else \
@@ -332,10 +346,10 @@ class LocalModel:
         self.recent = recent
         self.n_integrated = 0
         self._rendered = False
-        # The ray cast's range map is the image downsampled by this factor (Open3D's default 8); an
-        # image smaller than it on a side would give an empty range map, and the ray cast then
-        # hung now and then (an 8x6 test capture, 1 run in 3).
-        self._range_map_factor = max(1, min(8, height, width))
+        # The ray cast's range map is the image downsampled by this factor (Open3D's default 8). A
+        # factor that does not divide both sides makes the ray cast hang (80x60 with 8: every run;
+        # an 8x6 test capture with 8, 1 run in 3), so it is the largest divisor of both up to 8.
+        self._range_map_factor = max(f for f in range(1, 9) if height % f == 0 and width % f == 0)
 
     def integrate(self, image: o3d.t.geometry.RGBDImage, world_from_cam: np.ndarray) -> None:
         """Fuse one RGB-D frame at ``world_from_cam`` (Open3D takes ``cam_from_world``)."""
@@ -343,10 +357,10 @@ class LocalModel:
         blocks = self.grid.compute_unique_block_coordinates(
             image.depth, self.K, cam_from_world, 1.0, self.cfg.depth_max, float(self.cfg.trunc_voxels))
         if self.with_color:
-            self.grid.integrate(blocks, image.depth, image.color, self.K, self.K, cam_from_world, 1.0,
-                                self.cfg.depth_max, float(self.cfg.trunc_voxels))
+            self.grid.integrate(blocks, image.depth, image.color, self.K_integrate, self.K_integrate, cam_from_world,
+                                1.0, self.cfg.depth_max, float(self.cfg.trunc_voxels))
         else:
-            self.grid.integrate(blocks, image.depth, self.K, cam_from_world, 1.0, self.cfg.depth_max,
+            self.grid.integrate(blocks, image.depth, self.K_integrate, cam_from_world, 1.0, self.cfg.depth_max,
                                 float(self.cfg.trunc_voxels))
         self._recent_blocks = (self._recent_blocks + [blocks])[-self.recent:]
         self.n_integrated += 1
