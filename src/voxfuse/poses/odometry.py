@@ -19,7 +19,9 @@ constrains only three of the six directions; see :func:`constrained_directions`)
 Open3D's ``fitness`` (inlier pixels / all pixels) divided by the fraction of valid depth pixels.
 
 Pixel centres: voxfuse puts them at +0.5 (``conventions``); Open3D indexes pixels from 0 at their
-centres, so the intrinsics handed to Open3D have ``cx - 0.5, cy - 0.5`` (:func:`open3d_intrinsics`).
+centres, so the intrinsics handed to Open3D have ``cx - 0.5, cy - 0.5`` (:func:`open3d_intrinsics`),
+except those of the TSDF's ``integrate``, which truncates where the others round
+(:func:`open3d_integrate_intrinsics`).
 """
 
 from __future__ import annotations
