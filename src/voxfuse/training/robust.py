@@ -61,20 +61,46 @@ TRIM_FLOOR = 0.25
 TRIM_SETTLE_ITERS = 50
 
 
-class FrameAppearance:
-    """Learnable ``[A_f | b_f]`` ``[F, 3, 4]`` for the training frames and their Adam optimiser;
-    their mean over the frames is kept at ``[I | 0]`` (the gauge, see the module docstring)."""
+class _FrameParameters:
+    """Learnable per-frame parameters ``[F, ...]`` starting at ``start``, their Adam optimiser, and
+    the gauge: after every step their mean over the frames is projected back to ``start``. With
+    ``project_gradient`` the gradient's mean over the frames is removed before the step (Adam scales
+    each number alone, so a gradient common to all frames would move every frame alike and the
+    projection would undo the whole step)."""
 
-    def __init__(self, n_frames: int, lr: float, state: dict | None = None):
-        eye = torch.cat([torch.eye(3), torch.zeros(3, 1)], 1)
-        self.params = eye.repeat(n_frames, 1, 1).requires_grad_(True)
-        self._eye = eye
+    project_gradient = False
+
+    def __init__(self, start: torch.Tensor, n_frames: int, lr: float, state: dict | None = None):
+        self._mean = start
+        self.params = start.repeat(n_frames, *([1] * start.ndim)).requires_grad_(True)
         self.lr = lr
         self.optimiser = torch.optim.Adam([self.params], lr=lr)
         if state is not None:
             with torch.no_grad():
                 self.params.copy_(state["params"])
             self.optimiser.load_state_dict(state["optimiser"])
+
+    def step(self, lr_scale: float) -> None:
+        """One Adam step, then the projection onto the gauge."""
+        for group in self.optimiser.param_groups:
+            group["lr"] = self.lr * lr_scale
+        if self.project_gradient and self.params.grad is not None:
+            self.params.grad -= self.params.grad.mean(0)
+        self.optimiser.step()
+        self.optimiser.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            self.params -= self.params.mean(0) - self._mean
+
+    def state(self) -> dict:
+        return {"params": self.params.detach().clone(), "optimiser": self.optimiser.state_dict()}
+
+
+class FrameAppearance(_FrameParameters):
+    """Learnable ``[A_f | b_f]`` ``[F, 3, 4]`` for the training frames and their Adam optimiser;
+    their mean over the frames is kept at ``[I | 0]`` (the gauge, see the module docstring)."""
+
+    def __init__(self, n_frames: int, lr: float, state: dict | None = None):
+        super().__init__(torch.cat([torch.eye(3), torch.zeros(3, 1)], 1), n_frames, lr, state)
 
     def apply(self, rgb: torch.Tensor, opacity: torch.Tensor, background: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """The composited colours ``rgb`` ``[n_rays, 3]`` (opacity ``[n_rays]``, over ``background``
@@ -86,50 +112,18 @@ class FrameAppearance:
         return field + opacity[:, None] * p[:, :, 3] + behind
 
     def penalty(self) -> torch.Tensor:
-        return APPEARANCE_PENALTY * ((self.params - self._eye) ** 2).sum(dim=(1, 2)).mean()
-
-    def step(self, lr_scale: float) -> None:
-        """One Adam step, then the projection onto the gauge (mean map ``[I | 0]``)."""
-        for group in self.optimiser.param_groups:
-            group["lr"] = self.lr * lr_scale
-        self.optimiser.step()
-        self.optimiser.zero_grad(set_to_none=True)
-        with torch.no_grad():
-            self.params -= self.params.mean(0) - self._eye
-
-    def state(self) -> dict:
-        return {"params": self.params.detach().clone(), "optimiser": self.optimiser.state_dict()}
+        return APPEARANCE_PENALTY * ((self.params - self._mean) ** 2).sum(dim=(1, 2)).mean()
 
 
-class FrameCodes:
+class FrameCodes(_FrameParameters):
     """Learnable appearance codes ``[F, D]`` of the training frames and their Adam optimiser; their
-    mean over the frames is kept at 0 (the gauge, see the module docstring)."""
+    mean over the frames is kept at 0 (the gauge, see the module docstring), the gradient's mean
+    removed before each step."""
+
+    project_gradient = True
 
     def __init__(self, n_frames: int, size: int, lr: float, state: dict | None = None):
-        self.params = torch.zeros(n_frames, size, requires_grad=True)
-        self.lr = lr
-        self.optimiser = torch.optim.Adam([self.params], lr=lr)
-        if state is not None:
-            with torch.no_grad():
-                self.params.copy_(state["params"])
-            self.optimiser.load_state_dict(state["optimiser"])
-
-    def step(self, lr_scale: float) -> None:
-        """One Adam step on the gradient's part within the gauge (its mean over the frames removed:
-        Adam scales each number alone, so a gradient common to all frames would move every code
-        alike and the projection would undo the whole step), then the projection onto the gauge
-        (mean code 0)."""
-        for group in self.optimiser.param_groups:
-            group["lr"] = self.lr * lr_scale
-        if self.params.grad is not None:
-            self.params.grad -= self.params.grad.mean(0)
-        self.optimiser.step()
-        self.optimiser.zero_grad(set_to_none=True)
-        with torch.no_grad():
-            self.params -= self.params.mean(0)
-
-    def state(self) -> dict:
-        return {"params": self.params.detach().clone(), "optimiser": self.optimiser.state_dict()}
+        super().__init__(torch.zeros(size), n_frames, lr, state)
 
 
 def trim_in_effect(grown: int, n_growths: int, iters_since_growth: int) -> bool:
