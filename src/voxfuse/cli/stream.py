@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 
 from ..errors import VoxfuseError
 from ..io import FORMATS
@@ -128,7 +129,9 @@ def run(args) -> int:
     bbox = np.asarray(args.bbox, np.float64).reshape(2, 3) if args.bbox else None
     t0 = time.perf_counter()
     try:
-        s = run_stream(source, cfg, args.out, tracker, mcfg, kcfg, scfg, bbox, _viewer_factory(args), args.quiet)
+        # Open3D's ray cast logs every reallocation of its range map (INFO/WARNING, harmless): errors only
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            s = run_stream(source, cfg, args.out, tracker, mcfg, kcfg, scfg, bbox, _viewer_factory(args), args.quiet)
     except KeyboardInterrupt:
         if (args.out / "checkpoint.pt").is_file():
             print(f"interrupted: the map so far is saved in {args.out} (a valid run; see stream_summary.json)", file=sys.stderr)
