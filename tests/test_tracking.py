@@ -237,7 +237,9 @@ def test_model_render_matches_the_integrated_depth(capture):
         model.integrate(rgbd_image(capture.images[0], depth), capture.world_from_cam[0])
         first = image_array(model.render(capture.world_from_cam[0]).depth)
         again = image_array(model.render(capture.world_from_cam[0]).depth)
-    assert np.array_equal(first > 0, again > 0)
+    # Open3D's multi-threaded cast can differ by a pixel at a silhouette between two calls (measured:
+    # 2080 or 2081 valid pixels); a partial first cast lost about a fifth of them
+    assert np.count_nonzero((first > 0) != (again > 0)) <= 0.005 * np.count_nonzero(again > 0)
     both = (first > 0) & (depth > 0)
     assert both.sum() > 0.8 * (depth > 0).sum()
     assert np.median(np.abs(first[both] - depth[both])) < 0.02  # pixels of 3 cm at 1.8 m
@@ -542,6 +544,7 @@ def test_cli_writes_outputs_that_load_back(capture, tmp_path, capsys, with_imu):
     status = json.loads((out / "track_status.json").read_text())
     assert status["counts"] == {"tracked": capture.n_frames, "imu-only": 0, "lost": 0}
     assert [f["status"] for f in status["frames"]] == ["tracked"] * capture.n_frames
+    assert pixels_of(out / "trajectory.png", "tab:green") > 50 and pixels_of(out / "trajectory.png", "tab:red") == 0
 
 
 def test_cli_reports_lost_tracking_from_its_first_frame(capture, tmp_path, capsys):
@@ -554,6 +557,16 @@ def test_cli_reports_lost_tracking_from_its_first_frame(capture, tmp_path, capsy
     assert len(times) == capture.n_frames - 3  # lost frames are not in the trajectory
     tracked = load_capture(out)
     assert 8 not in tracked.splits["test"] and 6 not in tracked.splits["train"]
+    assert pixels_of(out / "trajectory.png", "tab:red") > 20  # the lost frames are drawn in red
+
+
+def pixels_of(png, colour: str, tol: int = 12) -> int:
+    """How many pixels of ``png`` are within ``tol`` (0-255, per channel) of matplotlib's ``colour``."""
+    from matplotlib.colors import to_rgb
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("RGB"), np.int32)
+    return int((np.abs(img - np.round(255 * np.array(to_rgb(colour)))).max(-1) <= tol).sum())
 
 
 def test_cli_says_when_depth_maps_are_tracked_at_their_own_times(tmp_path, capsys):

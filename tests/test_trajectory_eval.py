@@ -12,6 +12,7 @@ from voxfuse.cli.main import main
 from voxfuse.conventions import opengl_from_opencv_pose
 from voxfuse.errors import VoxfuseError
 from voxfuse.evaluation.trajectory import read_trajectory, trajectory_errors
+from voxfuse.evaluation.trajectory_plot import view_axes
 from voxfuse.io.tum import write_tum_trajectory
 
 # Six ground-truth positions on the axes (centroid 0) and radial perturbations of 1, 2 and 3 cm in
@@ -203,6 +204,42 @@ def test_cli_in_process(tmp_path, capsys):
     assert r["ate_m"].keys() >= {"rmse", "mean", "median", "max"}
     assert main(["eval-trajectory", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--align", "sim3"]) == 0
     assert "scale" in capsys.readouterr().out
+
+
+def test_cli_plot_draws_both_paths_and_the_error(tmp_path, capsys):
+    t, gt = axis_trajectory()
+    est = np.einsum("ij,njk->nik", rigid(), gt)
+    est[:, :3, 3] += 0.05 * np.random.default_rng(1).normal(size=(len(gt), 3))
+    write_tum_trajectory(tmp_path / "est.txt", t, est)
+    write_tum_trajectory(tmp_path / "gt.txt", t, gt)
+    png = tmp_path / "pics" / "traj.png"
+    assert main(["eval-trajectory", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--plot", str(png)]) == 0
+    assert f"-> {png}" in capsys.readouterr().out
+    from test_tracking import pixels_of
+
+    for colour in ("k", "tab:blue", "tab:red"):  # ground truth, the aligned estimate, the error curve
+        assert pixels_of(png, colour) > 30, colour
+
+
+def test_pairs_for_pictures_are_the_aligned_estimate():
+    t, gt = axis_trajectory()
+    e = trajectory_errors(t, np.einsum("ij,njk->nik", rigid(), gt), t, gt)
+    np.testing.assert_allclose(e.est_positions, gt[:, :3, 3], atol=1e-9)  # a rigid offset, aligned away
+    np.testing.assert_allclose(e.gt_positions, gt[:, :3, 3])
+    np.testing.assert_allclose(e.pair_times, t)
+    assert "est_positions" not in e.to_dict() and "ate_m" in e.to_dict()
+
+
+def test_view_axes_follow_the_path_and_gravity():
+    x = np.linspace(0, 4, 48)  # spreads 4 m along x, 0.6 m along y, 2 cm along z, barely correlated
+    p = np.stack([x, 0.3 * np.tile([1, -1], 24), 0.01 * np.tile([1, 1, -1, -1], 12)], 1)
+    axes = view_axes(p)
+    np.testing.assert_allclose(np.abs(axes), np.eye(3), atol=0.05)  # main direction x, then y, then z
+    assert np.linalg.det(axes) == pytest.approx(1.0)
+    up = view_axes(p, up=np.array([0.0, 2.0, 0.0]))  # y up: the view from above is across y
+    np.testing.assert_allclose(up[2], [0, 1, 0])
+    np.testing.assert_allclose(np.abs(up[0]), [1, 0, 0], atol=0.01)
+    assert np.linalg.det(up) == pytest.approx(1.0)
 
 
 def test_cli_bad_line_names_the_file_and_line(tmp_path, capsys):

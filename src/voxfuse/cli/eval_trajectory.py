@@ -26,6 +26,9 @@ def add_parser(sub, name: str) -> None:
     p.add_argument("est", type=Path, metavar="EST", help="estimated trajectory")
     p.add_argument("gt", type=Path, metavar="GT", help="ground-truth trajectory")
     p.add_argument("--json", type=Path, metavar="OUT", help="write every figure to this JSON file")
+    p.add_argument("--plot", type=Path, metavar="PNG",
+                   help="draw the ground truth and the aligned estimate (from above and from the side) and the "
+                   "position error over time to this PNG")
     p.add_argument("--align", choices=list(ALIGNMENTS), default="se3",
                    help="alignment of EST onto GT before scoring (default se3)")
     p.add_argument("--max-diff", type=options.nonnegative(), default=0.02, metavar="S",
@@ -44,7 +47,7 @@ def _line(name: str, stats: dict | None, unit: str) -> str:
 
 
 def run(args) -> int:
-    r = evaluate_trajectory_files(args.est, args.gt, args.align, args.max_diff, args.fps)
+    r = evaluate_trajectory_files(args.est, args.gt, args.align, args.max_diff, args.fps, args.plot)
     scale = f", scale {r['scale']:.4f}" if r["alignment"] == "sim3" else ""
     print(f"associated {r['n_associated']} poses (estimate {r['n_estimate']}, ground truth {r['n_ground_truth']}, "
           f"max diff {r['max_diff_s']:g} s); ground-truth path {r['gt_path_length_m']:.3f} m")
@@ -60,4 +63,6 @@ def run(args) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(r, indent=2))
         print(f"-> {args.json}")
+    if args.plot:
+        print(f"-> {args.plot}")
     return 0

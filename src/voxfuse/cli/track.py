@@ -12,6 +12,8 @@ Writes (a public interface):
   lost; ``t`` = the frame's timestamp, or ``k / fps`` for captures without timestamps.
 * ``DIR/track_status.json``: per-frame status (tracked / imu-only / lost) with reasons, timings,
   the settings, the gauge, gravity and bias estimates.
+* ``DIR/trajectory.png``: the camera path from above (across gravity when it is known) and from
+  the side, every frame coloured by its status, and the motion between frames over time.
 
 Exit status 1 (after writing everything) when frames are lost: their poses are motion-model guesses.
 """
@@ -29,6 +31,7 @@ import open3d as o3d
 from tqdm import tqdm
 
 from ..errors import VoxfuseError
+from ..evaluation.trajectory_plot import plot_tracked_path
 from ..io import FORMATS, load_capture
 from ..io.formats import detect_format
 from ..io.posed_transforms import source_files, write_posed_transforms
@@ -51,7 +54,8 @@ def add_parser(sub, name: str) -> None:
         "frame-to-model RGB-D odometry (Open3D) against a fused TSDF with keyframes and a motion model, "
         "fused with the IMU (gtsam preintegration, iSAM2) when there is one. Writes DIR/transforms.json "
         "(nerfstudio, the original files, estimated poses), DIR/trajectory.txt (TUM) and "
-        "DIR/track_status.json (per-frame status: tracked / imu-only / lost). The first pose is the "
+        "DIR/track_status.json (per-frame status: tracked / imu-only / lost) and DIR/trajectory.png (the path, "
+        "coloured by status). The first pose is the "
         "capture's first pose (it fixes the gauge, so the estimate compares with the ground truth). "
         "Exit status 1 when frames were lost.",
     )
@@ -158,6 +162,10 @@ def write_outputs(out: Path, capture_path: Path, fmt: str, capture, result: Trac
         "frames": [f.to_dict() for f in result.frames],
     }
     (out / "track_status.json").write_text(json.dumps(status, indent=2))
+    up = None if result.gravity_world is None else -np.asarray(result.gravity_world, np.float64)
+    plot_tracked_path(out / "trajectory.png", result.world_from_cam[:, :3, 3], [f.status for f in result.frames],
+                      result.timestamps, up, f"voxfuse track {capture_path.name}: {n} frames, IMU: {result.imu_used}"
+                      + (" (view from above: across gravity)" if up is not None else ""))
 
 
 def run(args) -> int:
@@ -179,7 +187,8 @@ def run(args) -> int:
     n = capture.n_frames
     print(f"tracked {counts['tracked']} / imu-only {counts['imu-only']} / lost {counts['lost']} of {n} frames "
           f"({capture.width}x{capture.height}, IMU: {result.imu_used}) at {n / result.seconds:.1f} frames/s; "
-          f"{time.perf_counter() - t0:.1f} s with loading -> {args.out}/transforms.json, trajectory.txt, track_status.json")
+          f"{time.perf_counter() - t0:.1f} s with loading -> {args.out}/transforms.json, trajectory.txt, "
+          f"track_status.json, trajectory.png")
     if capture.depth_timestamps is not None:
         print(frame_times_note(capture))
     stretches = result.lost_stretches()

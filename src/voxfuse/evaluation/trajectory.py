@@ -23,7 +23,7 @@ by (5, 0, 0) m has ATE 0 after ``se3`` alignment and ATE RMSE 5 m with ``none``;
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -83,9 +83,17 @@ class TrajectoryErrors:
     rpe_second_m: dict | None
     rpe_second_deg: dict | None
     n_rpe_second_pairs: int
+    #: The associated pairs, for pictures (not part of the JSON): times ``[n]`` (s), ground-truth and
+    #: aligned estimated camera centres ``[n, 3]`` (m).
+    pair_times: np.ndarray | None = field(default=None, repr=False)
+    gt_positions: np.ndarray | None = field(default=None, repr=False)
+    est_positions: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _PICTURE_ONLY}
+
+
+_PICTURE_ONLY = ("pair_times", "gt_positions", "est_positions")
 
 
 def _ranges(est_t: np.ndarray, gt_t: np.ndarray) -> str:
@@ -175,6 +183,8 @@ def trajectory_errors(est_times, est_poses, gt_times, gt_poses, align: str = "se
         ate_rotation_deg=error_stats(ate_rot), rpe_frame_m=error_stats(rpe_t), rpe_frame_deg=error_stats(rpe_r),
         n_rpe_frame_pairs=len(rpe_t), rpe_second_m=error_stats(sec_t) if pairs else None,
         rpe_second_deg=error_stats(sec_r) if pairs else None, n_rpe_second_pairs=len(pairs),
+        pair_times=np.asarray(gt_a.timestamps, np.float64), gt_positions=np.asarray(gt_a.positions_xyz, np.float64),
+        est_positions=np.asarray(est_a.positions_xyz, np.float64),
     )
 
 
@@ -277,11 +287,17 @@ def read_trajectory(path: Path, fps: float | None = None) -> tuple[np.ndarray, n
 
 
 def evaluate_trajectory_files(est: Path, gt: Path, align: str = "se3", max_diff: float = 0.02,
-                              fps: float | None = None) -> dict:
+                              fps: float | None = None, plot: Path | None = None) -> dict:
     """:func:`trajectory_errors` of two inputs read by :func:`read_trajectory`, as a dict with the
-    inputs named."""
+    inputs named; ``plot``: also draw the paths and the error over time to this PNG."""
     est_t, est_p, est_kind = read_trajectory(est, fps)
     gt_t, gt_p, gt_kind = read_trajectory(gt, fps)
     errors = trajectory_errors(est_t, est_p, gt_t, gt_p, align, max_diff, str(est), str(gt))
+    if plot is not None:
+        from .trajectory_plot import plot_trajectory_errors
+
+        plot_trajectory_errors(plot, errors.pair_times, errors.gt_positions, errors.est_positions,
+                               f"{est.name} against {gt.name}: ATE RMSE {100 * errors.ate_m['rmse']:.2f} cm "
+                               f"({errors.alignment} alignment)")
     return {"estimate": str(est), "estimate_format": est_kind, "ground_truth": str(gt), "ground_truth_format": gt_kind,
             "fps": fps, **errors.to_dict()}
