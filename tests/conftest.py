@@ -93,3 +93,12 @@ def box_and_ball(colour_of=lambda v: np.tile([0.8, 0.3, 0.15], (len(v), 1))) -> 
     v = m.vertices - 0.5 * (m.vertices.max(0) + m.vertices.min(0))
     v /= np.linalg.norm(m.vertices.max(0) - m.vertices.min(0))
     return ColoredMesh(v, np.asarray(m.faces), colour_of(v))
+
+
+def pixels_of(png: Path, colour: str, tol: int = 12) -> int:
+    """How many pixels of ``png`` are within ``tol`` (0-255, per channel) of matplotlib's ``colour``
+    (checks that a picture draws what it should)."""
+    from matplotlib.colors import to_rgb
+
+    img = np.asarray(Image.open(png).convert("RGB"), np.int32)
+    return int((np.abs(img - np.round(255 * np.array(to_rgb(colour)))).max(-1) <= tol).sum())

@@ -16,6 +16,7 @@ import open3d as o3d
 import pytest
 from gtsam.symbol_shorthand import X
 from scipy.spatial.transform import Rotation
+from conftest import pixels_of
 from test_io import write_tum
 
 from voxfuse.camera import look_at_pose, world_rays
@@ -558,15 +559,6 @@ def test_cli_reports_lost_tracking_from_its_first_frame(capture, tmp_path, capsy
     tracked = load_capture(out)
     assert 8 not in tracked.splits["test"] and 6 not in tracked.splits["train"]
     assert pixels_of(out / "trajectory.png", "tab:red") > 20  # the lost frames are drawn in red
-
-
-def pixels_of(png, colour: str, tol: int = 12) -> int:
-    """How many pixels of ``png`` are within ``tol`` (0-255, per channel) of matplotlib's ``colour``."""
-    from matplotlib.colors import to_rgb
-    from PIL import Image
-
-    img = np.asarray(Image.open(png).convert("RGB"), np.int32)
-    return int((np.abs(img - np.round(255 * np.array(to_rgb(colour)))).max(-1) <= tol).sum())
 
 
 def test_cli_says_when_depth_maps_are_tracked_at_their_own_times(tmp_path, capsys):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conftest import write_7scenes
+from conftest import pixels_of, write_7scenes
 from test_io import write_tum
 from voxfuse.cli.main import main
 from voxfuse.conventions import opengl_from_opencv_pose
@@ -215,8 +215,6 @@ def test_cli_plot_draws_both_paths_and_the_error(tmp_path, capsys):
     png = tmp_path / "pics" / "traj.png"
     assert main(["eval-trajectory", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--plot", str(png)]) == 0
     assert f"-> {png}" in capsys.readouterr().out
-    from test_tracking import pixels_of
-
     for colour in ("k", "tab:blue", "tab:red"):  # ground truth, the aligned estimate, the error curve
         assert pixels_of(png, colour) > 30, colour
 
