@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import requires_shared, shared_data, write_7scenes, write_blender
+from conftest import pixels_of, requires_shared, shared_data, write_7scenes, write_blender
 from test_io import write_tum
 from voxfuse.cli.main import main
 from voxfuse.errors import VoxfuseError
+from voxfuse.evaluation.trajectory_plot import STATUS_COLOURS
 from voxfuse.fields.voxel_field import GridConfig, VoxelField
 from voxfuse.io import load_capture
 from voxfuse.conventions import grid_vertex_coords
@@ -319,6 +320,8 @@ def test_a_short_stream_ends_as_a_run_that_eval_accepts(tmp_path, nerfstudio_dir
     frames = json.loads((run / "stream_frames.json").read_text())
     assert not any(f["keyframe"] for f in frames if f["held_out"])  # held-out frames are never mapped
     assert len((run / "stream_trajectory.txt").read_text().splitlines()) == 25
+    colour = STATUS_COLOURS[frames[0]["status"]]  # the path is drawn in its frames' status colour
+    assert pixels_of(run / "stream_trajectory.png", colour) > 20
     assert main(["eval", str(run)]) == 0
     assert json.loads((run / "metrics.json").read_text())["n_images"] == 3
     assert main(["render", str(run), "--out", str(tmp_path / "orbit"), "--orbit", "1"]) == 0

@@ -35,7 +35,8 @@ def add_parser(sub, name: str) -> None:
         "refined over all keyframes for --finish-seconds and RUN is a normal run folder (voxfuse eval, render, "
         "export, view), plus RUN/stream_summary.json (frames, frames_late, tracking_latency_p95_s, keyframes, "
         "mapping_iterations, wall_seconds, ...), RUN/stream_frames.json (every frame's latency, status and "
-        "keyframe choice) and RUN/stream_trajectory.txt (TUM). Ctrl-C saves the map so far as a valid run.",
+        "keyframe choice), RUN/stream_trajectory.txt (TUM) and RUN/stream_trajectory.png (the path, coloured by "
+        "status). Ctrl-C saves the map so far as a valid run.",
     )
     p.add_argument("capture", type=Path, help="capture folder (or transforms.json)")
     p.add_argument("--out", type=Path, required=True, metavar="RUN", help="run folder to create")

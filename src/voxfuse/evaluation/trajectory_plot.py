@@ -1,6 +1,7 @@
-"""Pictures of camera trajectories: ``voxfuse track``'s ``DIR/trajectory.png`` (the estimated path,
-coloured by each frame's tracking status) and ``voxfuse eval-trajectory --plot`` (estimate against
-ground truth after the alignment, and the position error over time).
+"""Pictures of camera trajectories: ``voxfuse track``'s ``DIR/trajectory.png`` and ``voxfuse
+stream``'s ``RUN/stream_trajectory.png`` (the path, coloured by each frame's status), and ``voxfuse
+eval-trajectory --plot`` (estimate against ground truth after the alignment, and the position error
+over time).
 
 Paths are drawn in two views: from above (the plane of the path's two main directions, or the
 plane perpendicular to gravity when it is known) and from the side (the main direction against the
@@ -13,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-#: Colour of each ``voxfuse track`` status.
-STATUS_COLOURS = {"tracked": "tab:green", "imu-only": "tab:orange", "lost": "tab:red"}
+#: Colour of each frame status of ``voxfuse track`` and ``voxfuse stream`` (``given``: the capture's pose).
+STATUS_COLOURS = {"tracked": "tab:green", "imu-only": "tab:orange", "lost": "tab:red", "given": "tab:purple"}
 
 
 def view_axes(positions: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:

@@ -37,6 +37,7 @@ import numpy as np
 
 from ..errors import VoxfuseError
 from ..io.posed_transforms import write_posed_transforms
+from ..evaluation.trajectory_plot import plot_tracked_path
 from ..io.tum import write_tum_trajectory
 from ..training.checkpoint import BackgroundCheckpointer, save_checkpoint
 from ..training.config import RunConfig
@@ -316,7 +317,7 @@ def run_stream(source, cfg: RunConfig, run_dir: Path, tracker=None, mcfg: Mapper
                kcfg: KeyframeConfig | None = None, scfg: StreamConfig | None = None, bbox: np.ndarray | None = None,
                viewer_factory=None, quiet: bool = False, clock=None) -> dict:
     """Stream ``source`` into a map written to ``run_dir`` (a normal run folder plus
-    ``stream_summary.json``, ``stream_frames.json`` and ``stream_trajectory.txt``); returns the
+    ``stream_summary.json``, ``stream_frames.json``, ``stream_trajectory.txt`` and ``.png``); returns the
     summary. ``cfg.capture``/``format``/``downscale`` say which capture ``voxfuse eval`` scores it
     on. ``tracker``: :class:`GivenPoses` by default. ``viewer_factory(scene)``: an optional
     :class:`voxfuse.viewer.Viewer` maker, called once the map exists. On Ctrl-C the map so far is
@@ -581,6 +582,9 @@ def _write_outputs(run_dir: Path, mapper: Mapper, cfg: RunConfig, shared: _Share
         (run_dir / "history.json").write_text(json.dumps(mapper.state.history or []))
     (run_dir / "stream_frames.json").write_text(json.dumps([f.to_dict() for f in shared.frames], indent=1))
     if shared.poses:
-        _, t, poses = zip(*shared.poses)
+        index, t, poses = zip(*shared.poses)
         write_tum_trajectory(run_dir / "stream_trajectory.txt", np.array(t), np.stack(poses))
+        status_of = {f.index: f.status for f in shared.frames}
+        plot_tracked_path(run_dir / "stream_trajectory.png", np.stack(poses)[:, :3, 3], [status_of[k] for k in index],
+                          np.array(t), title=f"voxfuse stream: {len(index)} frames")
     (run_dir / "stream_summary.json").write_text(json.dumps(summary, indent=2))
