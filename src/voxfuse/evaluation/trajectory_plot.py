@@ -43,10 +43,10 @@ def view_axes(positions: np.ndarray, up: np.ndarray | None = None) -> np.ndarray
 def _path_panels(fig):
     """Two axes (from above, from the side) with equal scales; returns them."""
     top, side = fig.add_subplot(1, 3, 1), fig.add_subplot(1, 3, 2)
-    for ax, (i, j), title in ((top, (0, 1), "from above"), (side, (0, 2), "from the side")):
+    for ax, title, ylabel in ((top, "from above", "second direction (m)"), (side, "from the side", "third direction (m)")):
         ax.set_title(title)
         ax.set_xlabel("main direction (m)")
-        ax.set_ylabel("second direction (m)" if j == 1 else "third direction (m)")
+        ax.set_ylabel(ylabel)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     return top, side
@@ -69,9 +69,9 @@ def _figure():
 
 def plot_tracked_path(path: Path, positions: np.ndarray, status: list[str], times: np.ndarray,
                       up: np.ndarray | None = None, title: str = "") -> None:
-    """``voxfuse track``'s picture: camera centres ``[n, 3]`` (m) coloured by status (tracked /
-    imu-only / lost), from above and from the side, and the distance between consecutive frames
-    against time (a jump is where tracking failed)."""
+    """The picture of ``voxfuse track`` and ``voxfuse stream``: camera centres ``[n, 3]`` (m)
+    coloured by status (:data:`STATUS_COLOURS`), from above and from the side, and the distance
+    between consecutive frames against time (a jump is where tracking failed)."""
     plt, fig = _figure()
     p = np.asarray(positions, np.float64)
     axes = view_axes(p, up)

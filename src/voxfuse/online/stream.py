@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VoxfuseError
-from ..io.posed_transforms import write_posed_transforms
 from ..evaluation.trajectory_plot import plot_tracked_path
+from ..io.posed_transforms import write_posed_transforms
 from ..io.tum import write_tum_trajectory
 from ..training.checkpoint import BackgroundCheckpointer, save_checkpoint
 from ..training.config import RunConfig
