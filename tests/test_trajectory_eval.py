@@ -238,6 +238,8 @@ def test_view_axes_follow_the_path_and_gravity():
     np.testing.assert_allclose(up[2], [0, 1, 0])
     np.testing.assert_allclose(np.abs(up[0]), [1, 0, 0], atol=0.01)
     assert np.linalg.det(up) == pytest.approx(1.0)
+    vertical = view_axes(np.outer(np.arange(5.0), [1.0, 0, 0]), up=np.array([1.0, 0, 0]))  # motion along up only
+    np.testing.assert_allclose(vertical @ vertical.T, np.eye(3), atol=1e-12)
 
 
 def test_cli_bad_line_names_the_file_and_line(tmp_path, capsys):

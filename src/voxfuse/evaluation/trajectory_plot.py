@@ -32,7 +32,9 @@ def view_axes(positions: np.ndarray, up: np.ndarray | None = None) -> np.ndarray
         u = np.asarray(up, np.float64) / np.linalg.norm(up)
         flat = centred - np.outer(centred @ u, u)
         _, _, vt = np.linalg.svd(flat, full_matrices=True)
-        first = vt[0] - (vt[0] @ u) * u
+        # the strongest direction across up: the first row of vt with a large part across u (their
+        # squared parts across u sum to 2, so one exceeds 0.5; a path along up alone has no main one)
+        first = next(r - (r @ u) * u for r in vt if np.linalg.norm(r - (r @ u) * u) > 0.5)
         first /= np.linalg.norm(first)
         axes = np.stack([first, np.cross(u, first), u])
     if np.linalg.det(axes) < 0:  # a right-handed view, so the side view is not mirrored
