@@ -50,3 +50,21 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     assert "demo summary" in out
     assert (tmp_path / "demo" / "run" / "metrics.json").is_file()
     assert len(list((tmp_path / "demo" / "orbit").glob("rgb_*.png"))) == 24
+
+
+def test_the_command_list_loads_no_command_and_matches_each_commands_help():
+    import subprocess
+    import sys
+
+    from voxfuse.cli.main import COMMANDS, build_parser
+
+    probe = ("import sys; from voxfuse.cli.main import build_parser; text = build_parser(listing=True).format_help(); "
+             "print(sorted(m for m in ('torch', 'open3d', 'trimesh', 'viser') if m in sys.modules)); print(text)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[0] == "[]"  # `voxfuse --help` imports none of the heavy libraries
+    full = build_parser()
+    sub = next(a for a in full._actions if a.dest == "command")
+    listed = {a.dest: a.help for a in sub._choices_actions}
+    assert set(listed) == set(COMMANDS)
+    for name, (_, summary) in COMMANDS.items():
+        assert listed[name] == summary and name in out

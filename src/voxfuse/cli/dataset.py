@@ -8,10 +8,11 @@ from pathlib import Path
 from ..sim.dataset import build_dataset, parse_procedural
 from . import options
 from .simulate import add_sim_options, sim_config
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
-    p = sub.add_parser(name, help="build object datasets of simulated captures")
+    p = sub.add_parser(name, help=SUMMARIES[name])
     actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     b = actions.add_parser(
         "build",

@@ -11,12 +11,13 @@ from ..sim.procedural import render_capture, write_nerfstudio
 from . import options
 from . import render as render_cmd
 from . import train as train_cmd
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="fit a generated scene end to end (no data needed)",
+        help=SUMMARIES[name],
         description="Render a procedural RGB-D scene (two spheres and a box on a checkerboard), "
         "write it as a nerfstudio capture, fit it for about a minute, evaluate on held-out views and "
         "render an orbit. Everything goes under --out.",

@@ -7,12 +7,13 @@ from pathlib import Path
 
 from ..evaluation.geometry import evaluate_geometry
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="score a run or a mesh against a ground-truth surface",
+        help=SUMMARIES[name],
         description="PRED: a run folder (its field is meshed by marching cubes) or a mesh file (e.g. from "
         "'voxfuse tsdf'). GT: a mesh, an occupancy .npz, or a simulated capture folder (gt_mesh.ply + "
         "occupancy_32/128.npz). Prints and writes accuracy, completeness, chamfer_l1, fscore (at "

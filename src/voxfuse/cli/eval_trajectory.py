@@ -7,12 +7,13 @@ from pathlib import Path
 
 from ..evaluation.trajectory import ALIGNMENTS, evaluate_trajectory_files
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="score an estimated camera trajectory against ground truth (ATE, RPE)",
+        help=SUMMARIES[name],
         description="Associate EST with GT by timestamp (nearest within --max-diff s), align EST onto GT "
         "(--align: se3 = rigid Umeyama, the default; sim3 = with scale; none), then report the ATE (position "
         "error after alignment: RMSE, mean, median, max, in m, and as %% of the GT path length), the absolute "

@@ -5,12 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..evaluation.evaluate import evaluate_run
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="evaluate a run on the test split",
+        help=SUMMARIES[name],
         description="Render the test frames of RUN's capture and write RUN/metrics.json (psnr, ssim, "
         "mse, rmse, mae with pixels in [0, 1]; depth_mae_m/depth_rmse_m when the capture has depth; "
         "per-image values) and RUN/contact_sheet.png (render | ground truth | error x4).",

@@ -10,12 +10,13 @@ from ..errors import VoxfuseError
 from ..export.geometry import DEFAULT_LEVEL, extract_mesh, occupancy_on_grid, rendered_points
 from ..runs import capture_of_run, load_run
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="export a mesh, a point cloud or an occupancy grid from a run",
+        help=SUMMARIES[name],
         description="Export geometry from RUN. Levels are the opacity of one field voxel "
         f"(1 - exp(-sigma * voxel_size)); default {DEFAULT_LEVEL}.",
     )

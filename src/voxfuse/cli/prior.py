@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..prior.config import OUTPUT_GRID, PriorConfig, PriorTrainConfig
 from . import options
+from .main import SUMMARIES
 
 DEFAULTS_P, DEFAULTS_T = PriorConfig(), PriorTrainConfig()
 #: Input views per object (each is encoded by the EfficientNet at once).
@@ -15,7 +16,7 @@ MAX_VIEWS = 64
 
 
 def add_parser(sub, name: str) -> None:
-    p = sub.add_parser(name, help="train and evaluate the learned few-view prior")
+    p = sub.add_parser(name, help=SUMMARIES[name])
     actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     t = actions.add_parser(
         "train",

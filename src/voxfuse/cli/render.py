@@ -9,12 +9,13 @@ import numpy as np
 from ..export.renders import orbit_poses, render_views
 from ..runs import capture_of_run, load_run
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="render RGB and depth images from a run",
+        help=SUMMARIES[name],
         description="Render RUN along its capture's test cameras (default) or N cameras on an orbit "
         "around the scene. Writes rgb_NNNN.png, depth_NNNN.png (16-bit, millimetres), "
         "depth_preview_NNNN.png and a nerfstudio transforms.json of the cameras.",

@@ -9,6 +9,7 @@ from ..sim.meshes import load_mesh
 from ..sim.simulate import SimConfig, check_config, simulate
 from ..sim.writer import write_capture
 from . import options
+from .main import SUMMARIES
 
 #: Frames and pixels per side; their product is checked against the memory (:func:`check_config`).
 MAX_VIEWS, MAX_SIZE = 10_000, 4096
@@ -68,7 +69,7 @@ def sim_config(args) -> SimConfig:
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="simulate an RGB-D + IMU capture from a mesh",
+        help=SUMMARIES[name],
         description="Normalise MESH (bounding-box diagonal 1, +y up; 1 unit = 1 m), ray-cast RGB, depth, "
         "normals and masks along a smooth trajectory, synthesise the IMU of a rig-mounted sensor, and write "
         "a nerfstudio capture with imu.csv (EuRoC columns), groundtruth.txt (TUM), gt_mesh.ply and "

@@ -9,12 +9,13 @@ from ..io import FORMATS
 from ..sensors.imu_noise import IMU_PRESETS
 from ..sim.capture_imu import SUPPORTED_FORMATS, simulate_capture_imu
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="synthesise an IMU stream for a posed RGB-D capture (e.g. 7-Scenes)",
+        help=SUMMARIES[name],
         description="Fit a smooth trajectory (cubic spline in position, RotationSpline in rotation) through the "
         "ground-truth camera poses of CAPTURE (%s) and write DIR: a nerfstudio capture whose frames point at the "
         "original image and depth files, with a SYNTHETIC IMU (gyroscope + accelerometer of a sensor rigidly "

@@ -20,13 +20,14 @@ from ..online.stream import GivenPoses, StreamConfig, run_stream
 from ..training.config import PRESETS, preset
 from ..viewer.network import LOCAL_HOST
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     k, m, s = KeyframeConfig(), MapperConfig(), StreamConfig()
     p = sub.add_parser(
         name,
-        help="reconstruct a capture online, frame by frame as it is replayed",
+        help=SUMMARIES[name],
         description="Replay CAPTURE (nerfstudio, 7-Scenes, TUM RGB-D or NeRF/Blender) in timestamp order, frames and "
         "IMU samples interleaved as a sensor delivers them, at its real rate (--rate 1), N times it, or as fast as "
         "frames are tracked (--rate max). Every frame gets a pose as it arrives; keyframes chosen by motion and "

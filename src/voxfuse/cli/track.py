@@ -40,6 +40,7 @@ from ..poses.odometry import METHODS, VOXEL_SIZE_RANGE, OdometryConfig
 from ..poses.timing import distinct_depth_maps
 from ..poses.tracker import REFERENCES, TrackerConfig, TrackResult, track
 from . import options
+from .main import SUMMARIES
 
 #: The shared 7-Scenes copy keeps every second frame of a 30 Hz recording.
 SEVEN_SCENES_FPS = 15.0
@@ -49,7 +50,7 @@ def add_parser(sub, name: str) -> None:
     d, od = TrackerConfig(), OdometryConfig()
     p = sub.add_parser(
         name,
-        help="estimate camera poses from depth and colour (and the IMU when the capture has one)",
+        help=SUMMARIES[name],
         description="Track CAPTURE (an RGB-D capture: 7-Scenes, TUM RGB-D, or nerfstudio with depth): "
         "frame-to-model RGB-D odometry (Open3D) against a fused TSDF with keyframes and a motion model, "
         "fused with the IMU (gtsam preintegration, iSAM2) when there is one. Writes DIR/transforms.json "

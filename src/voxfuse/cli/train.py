@@ -16,6 +16,7 @@ from ..training.checkpoint import load_checkpoint
 from ..training.config import PRESETS, RunConfig, preset
 from ..training.trainer import fit
 from . import options
+from .main import SUMMARIES
 
 
 #: --robust's appearance codes: 16 numbers per frame (validation captures, docs/validation.md).
@@ -25,7 +26,7 @@ ROBUST_CODES = 16
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="fit a neural voxel field to a capture",
+        help=SUMMARIES[name],
         description="Fit a neural voxel field to the training frames of CAPTURE (a NeRF/Blender, "
         "nerfstudio or 7-Scenes folder). Writes RUN/checkpoint.pt (atomically, every few seconds), "
         "RUN/config.json, RUN/history.json, RUN/loss.png and RUN/train_summary.json.",

@@ -8,12 +8,13 @@ from pathlib import Path
 from ..baselines.tsdf import depth_inside_masks, tsdf_fuse
 from ..io import FORMATS, load_capture
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="fuse a capture's depth into a mesh with Open3D TSDF integration",
+        help=SUMMARIES[name],
         description="Fuse the training frames of CAPTURE (the same frames 'voxfuse train' fits) with "
         "Open3D's VoxelBlockGrid TSDF integration and write the extracted coloured mesh.",
     )

@@ -11,12 +11,13 @@ from ..errors import VoxfuseError
 from ..runs import capture_of_run, load_run
 from ..viewer.network import LOCAL_HOST
 from . import options
+from .main import SUMMARIES
 
 
 def add_parser(sub, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="open a run in a web viewer (browser)",
+        help=SUMMARIES[name],
         description="Serve a web viewer of RUN: the field rendered from the browser's camera (RGB, depth, "
         "opacity or normals; low resolution while the camera moves, full quality when it stops), the "
         "capture's camera frusta and trajectory, and the training curves. Listens on 127.0.0.1 (this "
