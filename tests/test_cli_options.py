@@ -294,10 +294,11 @@ def test_max_seconds_stops_within_the_budget(tmp_path, nerfstudio_dir):
     s = json.loads((run / "train_summary.json").read_text())
     assert json.loads((run / "config.json").read_text())["train"]["max_epochs"] == RunConfig().train.max_epochs
     # The budget is checked before every iteration, so the loop ends within one iteration after it;
-    # allowed: three mean iterations (the last one may be slower, e.g. a grid growth).
+    # allowed: three mean iterations or 0.5 s, whichever is more (the last iteration may be slower: a
+    # grid growth, or a loaded machine, where one took 0.11 s against a 21 ms mean).
     iteration = s["loop_seconds"] / s["iterations"]
     assert s["iterations"] > 0
-    assert BUDGET_S <= s["loop_seconds"] <= BUDGET_S + 3 * iteration + 0.02, (s["loop_seconds"], iteration)
+    assert BUDGET_S <= s["loop_seconds"] <= BUDGET_S + max(3 * iteration, 0.5), (s["loop_seconds"], iteration)
     finish = s["wall_seconds"] - s["setup_seconds"] - s["compile_seconds"] - s["loop_seconds"]
     record("test_cli_options::test_max_seconds_stops_within_the_budget",
            f"--max-seconds {BUDGET_S:g}: loop {s['loop_seconds']:.2f} s ({s['iterations']} iterations of "

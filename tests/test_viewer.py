@@ -413,15 +413,18 @@ def test_browser_draws_the_scene_and_follows_the_camera(chromium, scene):
         viewer.set_cameras_visible(False)
         with open_viewer_page(viewer.url, 800, 600) as page:
             first = _full_frame_after(viewer, 0)
-            page.wait_for_timeout(2000)  # real time: the frame travels over the websocket, then is drawn
-            shown = _screenshot(page)
             assert (first.width, first.height) == (400, 300)  # the canvas' aspect at full quality
-            assert any(f["w"] == 400 and f["h"] == 300 for f in received_frames(page))
 
             # what is drawn is our frame, upright: compare with the rendered image, scaled to the page
-            drawn = np.asarray(Image.fromarray(viewer.last_image).resize((800, 600), Image.BILINEAR), np.float64) / 255
-            err = np.abs(shown[CLEAR] - drawn[CLEAR]).mean()
-            err_flipped = np.abs(shown[CLEAR] - drawn[::-1][CLEAR]).mean()
+            # (polled: the frame travels over the websocket, then is drawn; a loaded machine takes seconds)
+            def drawn_errors():
+                shown = _screenshot(page)
+                drawn = np.asarray(Image.fromarray(viewer.last_image).resize((800, 600), Image.BILINEAR), np.float64) / 255
+                errs = (np.abs(shown[CLEAR] - drawn[CLEAR]).mean(), np.abs(shown[CLEAR] - drawn[::-1][CLEAR]).mean())
+                return (shown, errs) if errs[0] < 0.05 else None
+
+            shown, (err, err_flipped) = _wait_for(drawn_errors, what="the full-quality frame on the page")
+            assert any(f["w"] == 400 and f["h"] == 300 for f in received_frames(page))
             assert err < 0.05 and err_flipped > 2 * err, (err, err_flipped)
             assert shown[CLEAR].std() > 0.1  # not a blank canvas
 
