@@ -21,7 +21,9 @@ the distractor). Scores: test PSNR on the clean held-out views (``voxfuse eval``
 the clean capture fitted without robust measures. The clean and lighting captures are also fitted
 with per-frame appearance codes (``--appearance-codes 16``) and scored by NeRF-W's protocol as well
 (``voxfuse eval --fit-appearance``: a code fitted on each test image's left half, its right half
-scored; a fit without codes is scored on the right halves alone), in a second table. Target (issue 8): with the robust measures, each
+scored; a fit without codes is scored on the right halves alone), in a second table; so are fits
+with a learned light per frame (``--frame-lighting``: spherical harmonics over the density's normals,
+its light fitted on each test image's left half). Target (issue 8): with the robust measures, each
 variant within 1 dB PSNR and 0.03 F-score of the clean capture. Nothing is tuned here.
 """
 
@@ -46,9 +48,10 @@ VARIANTS = {"clean": [], "occluders": ["--occluders", "3"], "lighting": ["--ligh
             "distractor": ["--distractor"]}
 #: The fits of each capture: name -> `voxfuse train` options.
 MEASURES = {"none": [], "robust": ["--robust"], "appearance": ["--appearance"], "trim": ["--robust-trim", "0.2"],
-            "drop": ["--drop-transients"], "codes": ["--appearance-codes", "16"]}
-FITS = {"clean": ("none", "robust", "codes"), "occluders": ("none", "robust", "trim", "drop"),
-        "lighting": ("none", "robust", "appearance", "codes"), "distractor": ("none", "robust", "trim", "drop")}
+            "drop": ["--drop-transients"], "codes": ["--appearance-codes", "16"],
+            "lighting": ["--frame-lighting"]}
+FITS = {"clean": ("none", "robust", "codes", "lighting"), "occluders": ("none", "robust", "trim", "drop"),
+        "lighting": ("none", "robust", "appearance", "codes", "lighting"), "distractor": ("none", "robust", "trim", "drop")}
 #: Variants also scored by NeRF-W's protocol (`voxfuse eval --fit-appearance`: each test image's
 #: appearance code fitted on its left half, its right half scored; nothing fitted without codes).
 HALF_PROTOCOL = ("clean", "lighting")

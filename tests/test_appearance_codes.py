@@ -199,7 +199,7 @@ def test_eval_fit_appearance_scores_right_halves(tmp_path, lit_capture, capsys):
                      "--masks", "off", "--quiet", *extra]) == 0
         assert main(["eval", str(tmp_path / name), "--fit-appearance"]) == 0
     out = capsys.readouterr().out
-    assert "codes fitted on the left halves" in out and "no codes to fit" in out
+    assert "codes fitted on the left halves" in out and "nothing to fit" in out
     m = json.loads((tmp_path / "coded" / "metrics_appearance_fit.json").read_text())
     assert m["appearance_codes"] == CODES and "left half" in m["protocol"] and m["n_images"] == 3
     assert not (tmp_path / "coded" / "metrics.json").exists()  # the plain protocol's file is its own

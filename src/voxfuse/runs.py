@@ -19,8 +19,10 @@ from .camera import move_cameras, transform_points, view_rays
 from .errors import VoxfuseError
 from .fields.sparse_field import field_from_state
 from .fields.voxel_field import VoxelField
+from .rendering.compositing import weights_from_alphas
+from .rendering.lighting import ray_normals, shaded, shading
 from .rendering.render import RenderSettings, render_chunked
-from .rendering.sampling import block_distances
+from .rendering.sampling import block_distances, march_visible
 from .io import load_capture
 from .types import Capture, Rays, RenderOutput
 from .training.checkpoint import load_checkpoint
@@ -91,6 +93,10 @@ class FittedScene:
     #: frame). Set by ``train --refine-poses`` (its refined cameras aligned back onto the given ones);
     #: cameras and points in world coordinates are mapped into the field's frame when rendered.
     world_from_field: np.ndarray | None = None
+    #: ``[9]`` spherical-harmonic light that shades the field's colour by the surface normal
+    #: (:mod:`voxfuse.rendering.lighting`): a field trained with ``--frame-lighting`` renders with
+    #: its training frames' mean light; None: the field's colour as it is.
+    light: torch.Tensor | None = None
     _blocks: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def blocks(self) -> np.ndarray:
@@ -128,20 +134,40 @@ class FittedScene:
             unit = 1.0 / float(np.cbrt(np.linalg.det(self.world_from_field[:3, :3])))
         return view_rays(intrinsics, world_from_cam, height, width, distortion), unit
 
+    def visible_samples(self, rays: Rays):
+        """The samples of ``rays`` whose compositing weight reaches the render threshold, and their weights."""
+        field, settings = self.field, self.settings
+        if settings.weight_threshold <= 0:
+            raise VoxfuseError("visible samples need render settings with a weight threshold > 0")
+        with torch.no_grad():
+            samples, alpha = march_visible(rays, field.lo, field.hi, self.occupancy, field.step * settings.step_scale,
+                                           field.density_grid(), settings.weight_threshold, settings.near, settings.far,
+                                           blocks=self.blocks())
+            return samples, weights_from_alphas(samples, alpha)
+
+    def ray_normals(self, rays: Rays) -> torch.Tensor:
+        """``[n, 3]`` unit normals of the surfaces the rays see (:func:`~voxfuse.rendering.lighting.ray_normals`)."""
+        return ray_normals(self.field, *self.visible_samples(rays))
+
     def render_view(self, intrinsics, world_from_cam, height: int, width: int, distortion=None, code=None):
         """Render one camera (``world_from_cam`` in the capture's world frame): rgb ``[H, W, 3]``,
         z-depth ``[H, W]`` in world units (of the visible surface, ``sum w t / sum w`` converted to z;
         0 where opacity < 0.5) and opacity ``[H, W]``. ``code``: the appearance code ``[D]`` to render
-        with (a field with appearance codes; None = code 0, the training frames' mean)."""
+        with (a field with appearance codes; None = code 0, the training frames' mean). The colour is
+        shaded by :attr:`light` when there is one."""
         rays, unit = self.camera_rays(intrinsics, world_from_cam, height, width, distortion)
         if code is not None:
             rays.codes = torch.as_tensor(code, dtype=torch.float32).expand(len(rays), -1)
         out = self.render_rays(rays)
+        rgb = out.rgb
+        if self.light is not None:
+            with torch.no_grad():
+                rgb = shaded(rgb, out.opacity, self.background.rgb(rays.dirs), shading(self.light, self.ray_normals(rays)))
         opacity = out.opacity.numpy()
         t = out.depth.numpy() / np.maximum(opacity, 1e-6) / unit
         z = np.where(opacity >= 0.5, t * rays.dir_z_cam.numpy(), 0.0)
         return (
-            out.rgb.numpy().reshape(height, width, 3),
+            rgb.numpy().reshape(height, width, 3),
             z.reshape(height, width).astype(np.float32),
             opacity.reshape(height, width),
         )
@@ -154,7 +180,9 @@ def load_run(run_dir: Path) -> tuple[FittedScene, RunConfig, dict]:
     field = field_from_state(cfg.grid, state["field"])
     bg = Background(state["background"]["logits"], state["background"]["learned"])
     settings = RenderSettings(weight_threshold=cfg.train.render_weight_threshold)
-    return FittedScene(field, bg, state["occupancy"], settings, state.get("world_from_field")), cfg, state
+    lights = (state.get("lighting") or {}).get("params")
+    light = None if lights is None else lights.mean(0)  # the training frames' mean light
+    return FittedScene(field, bg, state["occupancy"], settings, state.get("world_from_field"), light), cfg, state
 
 
 def capture_of_run(cfg: RunConfig) -> Capture:

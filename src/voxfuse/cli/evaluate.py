@@ -22,8 +22,8 @@ def add_parser(sub, name: str) -> None:
                    "Blender's val, or those `train --val-every N` held out; RUN/metrics_val.json)")
     p.add_argument("--fit-appearance", action="store_true",
                    help="NeRF-W's protocol for lighting that changes between frames: fit each image's appearance code "
-                   "(a run trained with --appearance-codes) on its left half, score its right half; writes "
-                   "RUN/metrics_appearance_fit.json (a run without codes: the right halves, nothing fitted)")
+                   "(a run trained with --appearance-codes) and light (--frame-lighting) on its left half, score its "
+                   "right half; writes RUN/metrics_appearance_fit.json (a run with neither: the right halves, nothing fitted)")
     p.set_defaults(run=run)
 
 
@@ -34,6 +34,7 @@ def run(args) -> int:
         line += f", depth MAE {m['depth_mae_m'] * 100:.1f} cm (RMSE {m['depth_rmse_m'] * 100:.1f} cm)"
     name = ("metrics" if args.split == "test" else f"metrics_{args.split}") + ("_appearance_fit" if args.fit_appearance else "") + ".json"
     if args.fit_appearance:
-        line += f" (right halves; {'codes fitted on the left halves' if m['appearance_codes'] else 'no codes to fit'})"
+        fitted = [what for what, has in (("codes", m["appearance_codes"]), ("light", m["frame_lighting"])) if has]
+        line += f" (right halves; {' and '.join(fitted) + ' fitted on the left halves' if fitted else 'nothing to fit'})"
     print(line + f"; {m['render_seconds_per_image'] * 1000:.0f} ms per image -> {args.run_dir / name}")
     return 0

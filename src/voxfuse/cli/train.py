@@ -103,6 +103,10 @@ def add_parser(sub, name: str) -> None:
                    help="a learned code of D numbers per training frame that the colour decoder also takes "
                    "(NeRF-W's appearance embedding: shading that changes with the light); held-out frames are "
                    "rendered with the mean code, or `voxfuse eval --fit-appearance` fits one per test image")
+    p.add_argument("--frame-lighting", action="store_true",
+                   help="a learned light per training frame (spherical harmonics of degree 2 over the surface normal, "
+                   "normals from the density) that shades the field's colour; `voxfuse eval --fit-appearance` fits "
+                   "one per test image")
     p.add_argument("--robust-trim", type=options.fraction(below_one=True), metavar="Q",
                    help="trimmed loss: from the last grid growth on, leave rays whose colour residual exceeds 3x the "
                    "batch median and 0.25 out of the loss, at most a fraction Q of each batch (0 = off)")
@@ -152,6 +156,8 @@ def resolve_config(args) -> RunConfig:
         train["refine_poses"] = True
     if args.appearance or args.robust:
         train["appearance"] = True
+    if args.frame_lighting:
+        train["frame_lighting"] = True
     if args.robust_trim is not None or args.robust:
         train["robust_trim"] = 0.2 if args.robust_trim is None else args.robust_trim
     if args.drop_transients:
@@ -240,6 +246,7 @@ RUN_SHAPE = [
     ("--appearance", lambda a: a.appearance or a.robust, lambda c: c.train.appearance),
     ("--appearance-codes", lambda a: a.appearance_codes is not None or (a.robust and a.prior is None),
      lambda c: c.grid.appearance_code_size),
+    ("--frame-lighting", lambda a: a.frame_lighting, lambda c: c.train.frame_lighting),
     ("--robust-trim", lambda a: a.robust_trim is not None or a.robust, lambda c: c.train.robust_trim),
     ("--drop-transients", lambda a: a.drop_transients or a.robust, lambda c: c.train.transients),
     ("--prior", lambda a: a.prior, lambda c: c.train.prior),

@@ -13,7 +13,7 @@ from ..errors import VoxfuseError
 from ..io.images import write_png
 from ..runs import FittedScene, capture_of_run, load_run
 from ..types import Capture
-from .appearance_fit import code_size, left_half_code
+from .appearance_fit import code_size, left_half_code, left_half_relit
 from .metrics import depth_metrics, image_metrics
 
 CONTACT_SHEET_ROWS = 6
@@ -24,7 +24,8 @@ def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", pr
     """Render every frame of ``split`` and return metrics (means plus per-image values) and the
     renders, as ``(metrics, [(name, rgb, gt, z), ...])``. ``fit_appearance``: NeRF-W's protocol
     (:mod:`.appearance_fit`): each image's appearance code is fitted on its left half, and the
-    metrics and renders are of its right half."""
+    metrics and renders are of its right half; a field with a light (``scene.light``) has its light
+    fitted there too."""
     per_image, renders = [], []
     render_time = fit_time = 0.0
     for i in tqdm(capture.splits[split], desc="eval", disable=not progress):
@@ -36,7 +37,10 @@ def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", pr
             code = left_half_code(scene, capture.intrinsics[i], capture.world_from_cam[i], gt, dist)
             fit_time += time.perf_counter() - t0
         t0 = time.perf_counter()
-        rgb, z, _ = scene.render_view(capture.intrinsics[i], capture.world_from_cam[i], capture.height, capture.width, dist, code)
+        if fit_appearance and scene.light is not None:
+            rgb, z, _ = left_half_relit(scene, capture.intrinsics[i], capture.world_from_cam[i], gt, dist, code)
+        else:
+            rgb, z, _ = scene.render_view(capture.intrinsics[i], capture.world_from_cam[i], capture.height, capture.width, dist, code)
         render_time += time.perf_counter() - t0
         if fit_appearance:
             right = np.s_[:, capture.width // 2 :]
@@ -61,8 +65,9 @@ def evaluate_scene(scene: FittedScene, capture: Capture, split: str = "test", pr
         "per_image": per_image,
     }
     if fit_appearance:
-        metrics["protocol"] = "appearance code fitted on each image's left half, scores of its right half (NeRF-W)"
+        metrics["protocol"] = "appearance (code, light) fitted on each image's left half, scores of its right half (NeRF-W)"
         metrics["appearance_codes"] = code_size(scene)
+        metrics["frame_lighting"] = scene.light is not None
         metrics["appearance_fit_seconds_per_image"] = fit_time / max(1, len(per_image))
     return metrics, renders
 

@@ -22,6 +22,9 @@
   mean of exactly 0 after every step (the same gauge: code 0 is the frames' average appearance,
   what held-out frames are rendered with unless a code is fitted for them:
   :mod:`voxfuse.evaluation.appearance_fit`, NeRF-W's protocol).
+* **Per-frame lighting** (``train --frame-lighting``): each training frame has a learned
+  spherical-harmonic light that shades the field's colour by the surface normal
+  (:mod:`voxfuse.rendering.lighting`, :class:`FrameLighting`).
 * **Trimmed photometric loss** (RobustNeRF's trimmed estimator, without its spatial smoothing): a
   ray is an outlier when its RMS colour residual ``e = sqrt(mean_c (C - C_gt)^2)`` exceeds
   ``max(TRIM_MEDIAN_MULTIPLE * median(e), TRIM_FLOOR)`` over the batch; at most a fraction ``trim``
@@ -55,6 +58,8 @@ from __future__ import annotations
 
 import torch
 
+from ..rendering.lighting import shaded, shading, uniform_light
+
 APPEARANCE_PENALTY = 1e-4
 TRIM_MEDIAN_MULTIPLE = 3.0
 TRIM_FLOOR = 0.25
@@ -63,12 +68,14 @@ TRIM_SETTLE_ITERS = 50
 
 class _FrameParameters:
     """Learnable per-frame parameters ``[F, ...]`` starting at ``start``, their Adam optimiser, and
-    the gauge: after every step their mean over the frames is projected back to ``start``. With
-    ``project_gradient`` the gradient's mean over the frames is removed before the step (Adam scales
+    the gauge: after every step their mean over the frames is projected back to ``start`` (only the
+    numbers ``gauge_index`` picks of each frame's, all of them by default). With ``project_gradient``
+    the gradient's mean over the frames is removed from those numbers before the step (Adam scales
     each number alone, so a gradient common to all frames would move every frame alike and the
     projection would undo the whole step)."""
 
     project_gradient = False
+    gauge_index = ...
 
     def __init__(self, start: torch.Tensor, n_frames: int, lr: float, state: dict | None = None):
         self._mean = start
@@ -84,12 +91,13 @@ class _FrameParameters:
         """One Adam step, then the projection onto the gauge."""
         for group in self.optimiser.param_groups:
             group["lr"] = self.lr * lr_scale
+        g = self.gauge_index
         if self.project_gradient and self.params.grad is not None:
-            self.params.grad -= self.params.grad.mean(0)
+            self.params.grad[:, g] -= self.params.grad[:, g].mean(0)
         self.optimiser.step()
         self.optimiser.zero_grad(set_to_none=True)
         with torch.no_grad():
-            self.params -= self.params.mean(0) - self._mean
+            self.params[:, g] -= self.params[:, g].mean(0) - self._mean[g]
 
     def state(self) -> dict:
         return {"params": self.params.detach().clone(), "optimiser": self.optimiser.state_dict()}
@@ -124,6 +132,23 @@ class FrameCodes(_FrameParameters):
 
     def __init__(self, n_frames: int, size: int, lr: float, state: dict | None = None):
         super().__init__(torch.zeros(size), n_frames, lr, state)
+
+
+class FrameLighting(_FrameParameters):
+    """Learnable spherical-harmonic lights ``L_f`` ``[F, 9]`` of the training frames
+    (:mod:`voxfuse.rendering.lighting`) and their Adam optimiser; the mean of ``L_f0`` over the
+    frames is held at the uniform light's, the other numbers are free."""
+
+    project_gradient = True
+    gauge_index = 0
+
+    def __init__(self, n_frames: int, lr: float, state: dict | None = None):
+        super().__init__(uniform_light(), n_frames, lr, state)
+
+    def apply(self, rgb: torch.Tensor, opacity: torch.Tensor, background: torch.Tensor, rows: torch.Tensor,
+              normals: torch.Tensor) -> torch.Tensor:
+        """The composited colours ``rgb`` of rays seen by frames ``rows`` with their normals, shaded."""
+        return shaded(rgb, opacity, background, shading(self.params[rows], normals))
 
 
 def trim_in_effect(grown: int, n_growths: int, iters_since_growth: int) -> bool:

@@ -32,6 +32,7 @@ from ..fields.sparse_field import SparseVoxelField, field_from_state
 from ..fields.voxel_field import VoxelField, box_shape
 from ..io.formats import detect_format
 from ..io.posed_transforms import source_files, write_posed_transforms
+from ..rendering.lighting import ray_normals
 from ..rendering.render import RenderSettings, render_rays
 from ..runs import Background, FittedScene, border_colour
 from ..types import Capture
@@ -41,7 +42,7 @@ from .frames import TrainFrames
 from .losses import depth_l1_loss, line_of_sight_loss, mask_loss, opacity_entropy_loss, photometric_loss, psnr_from_mse
 from .optim import SparseGridAdam
 from .pose_refinement import GyroPrior, PoseCorrections
-from .robust import FrameAppearance, FrameCodes, inlier_rays, trim_in_effect, trimmed_photometric_loss
+from .robust import FrameAppearance, FrameCodes, FrameLighting, inlier_rays, trim_in_effect, trimmed_photometric_loss
 from .smoothness import smooth_touched
 from .transients import without_transients
 
@@ -70,6 +71,7 @@ class TrainState:
     notes: list | None = None  # warnings found during the fit (kept in the summary)
     capture: Capture | None = None  # what the sparse grid allocates from (depth of the training frames)
     codes: FrameCodes | None = None  # per-frame appearance codes (GridConfig.appearance_code_size > 0)
+    lighting: FrameLighting | None = None  # per-frame spherical-harmonic light (TrainConfig.frame_lighting)
 
 
 def _dense_optimiser(cfg: RunConfig, field: VoxelField, bg: Background) -> torch.optim.Adam:
@@ -150,12 +152,16 @@ def initial_state(capture: Capture, cfg: RunConfig, start: VoxelField | None = N
     codes = _frame_codes(cfg, len(train_idx), None)
     return TrainState(scene, opt_d, opt_f, _dense_optimiser(cfg, field, bg), np.random.default_rng(t.seed),
                       grown=0 if start is None else 1, history=[], poses=poses, appearance=appearance, notes=[],
-                      capture=capture, codes=codes)
+                      capture=capture, codes=codes, lighting=_frame_lighting(cfg, len(train_idx), None))
 
 
 def _frame_codes(cfg: RunConfig, n_frames: int, saved: dict | None) -> FrameCodes | None:
     size = cfg.grid.appearance_code_size
     return FrameCodes(n_frames, size, cfg.train.lr_appearance_codes, saved) if size else None
+
+
+def _frame_lighting(cfg: RunConfig, n_frames: int, saved: dict | None) -> FrameLighting | None:
+    return FrameLighting(n_frames, cfg.train.lr_lighting, saved) if cfg.train.frame_lighting else None
 
 
 def prior_start(capture: Capture, cfg: RunConfig) -> VoxelField:
@@ -192,6 +198,7 @@ def state_dict(state: TrainState, cfg: RunConfig) -> dict:
         "poses": None if state.poses is None else state.poses.state(),
         "appearance": None if state.appearance is None else state.appearance.state(),
         "codes": None if state.codes is None else state.codes.state(),
+        "lighting": None if state.lighting is None else state.lighting.state(),
         "world_from_field": s.world_from_field,
     }
 
@@ -218,7 +225,8 @@ def restore_state(saved: dict, cfg: RunConfig, capture: Capture) -> TrainState:
         appearance = FrameAppearance(len(capture.splits["train"]), cfg.train.lr_appearance, saved.get("appearance"))
     return TrainState(scene, opt_d, opt_f, opt_dense, rng, saved["it"], saved["seconds"], saved["grown"], saved["history"],
                       poses, appearance, saved.get("it_at_growth", 0), saved.get("notes", []), capture,
-                      _frame_codes(cfg, len(capture.splits["train"]), saved.get("codes")))
+                      _frame_codes(cfg, len(capture.splits["train"]), saved.get("codes")),
+                      _frame_lighting(cfg, len(capture.splits["train"]), saved.get("lighting")))
 
 
 def growth_schedule(cfg: RunConfig, n_rays: int, fits_depth: bool) -> RunConfig:
@@ -370,7 +378,11 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
     rgb_gt, depth_gt, mask_gt = data.targets(rows, pixels)
     bg = scene.background.rgb(rays.dirs)
     out = render_rays(scene.field, rays, scene.occupancy, bg, scene.settings, offsets, scene.blocks())
-    rgb = out.rgb if state.appearance is None else state.appearance.apply(out.rgb, out.opacity, bg, rows)
+    rgb = out.rgb
+    if state.lighting is not None:
+        rgb = state.lighting.apply(rgb, out.opacity, bg, rows, ray_normals(scene.field, out.samples, out.weights))
+    if state.appearance is not None:
+        rgb = state.appearance.apply(rgb, out.opacity, bg, rows)
     mse = photometric_loss(rgb, rgb_gt)
     loss, keep = mse, None
     if t.robust_trim > 0 and trim_in_effect(state.grown, len(t.grow_at), state.it - state.it_at_growth):
@@ -412,6 +424,8 @@ def train_step(state: TrainState, data: TrainFrames, cfg: RunConfig, lr_scale: f
         state.appearance.step(lr_scale)
     if state.codes is not None:
         state.codes.step(lr_scale)
+    if state.lighting is not None:
+        state.lighting.step(lr_scale)
     return float(loss.detach()), float(mse.detach())
 
 
