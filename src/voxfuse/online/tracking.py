@@ -32,8 +32,9 @@ IMU_KEEP_S = 2.0  # IMU samples older than this before the last frame are droppe
 
 #: Online, only keyframes are fused into the tracking TSDF (the batch tracker fuses every accepted
 #: frame): measured on 120 redkitchen frames at 160x120, 36 instead of 70 ms a frame (busy CPU) for
-#: 2.8 instead of 2.5 cm position RMSE.
-ONLINE_TRACKER = TrackerConfig(integrate_all=False)
+#: 2.8 instead of 2.5 cm position RMSE. iSAM2 relinearises less often (threshold 0.1, gtsam's default,
+#: against 0.01 offline): each frame's graph update stays short (TrackerConfig.relinearize_threshold).
+ONLINE_TRACKER = TrackerConfig(integrate_all=False, relinearize_threshold=0.1)
 
 
 class OdometryTracking:

@@ -113,6 +113,12 @@ class TrackerConfig:
     gate_translation: float = 0.15  # m
     gate_translation_per_s: float = 0.15  # m/s
     gate_after_frames: int = 10
+    #: iSAM2 relinearises a state whose update exceeds this (gtsam's default is 0.1). Offline
+    #: (``voxfuse track``) 0.01: the final smoothed poses; a stream takes 0.1 (ONLINE_TRACKER), which
+    #: keeps each frame's update short: on the validation chair 341fcdd8 (300 frames at 30 Hz, IMU)
+    #: its 95th percentile 2.9 ms against 15.9 ms (the longest 7 against 43 ms) for an ATE of 0.57
+    #: against 0.62 cm (docs/validation.md).
+    relinearize_threshold: float = 0.01
     #: Pick the TSDF voxel from the first frame (:func:`odometry.footprint_voxel_size`) instead of
     #: ``odometry.voxel_size`` (``voxfuse track`` does unless ``--voxel-size`` is given).
     voxel_from_first_frame: bool = False
@@ -290,7 +296,7 @@ class InertialGraph:
         self.gravity_world = None if gravity_world is None else np.asarray(gravity_world, np.float64)
         params = gtsam.ISAM2Params()
         params.setFactorization("QR")  # Cholesky reports the tight first-pose prior + IMU as indeterminate
-        params.setRelinearizeThreshold(0.01)
+        params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = 1
         self.isam = gtsam.ISAM2(params)
         self.times = [t0]
