@@ -42,6 +42,7 @@ def stream(capture: Path, run: Path, extra: list[str]) -> dict:
     measured = run_measured(["stream", str(capture), "--out", str(run), "--quiet"] + extra)
     summary = json.loads((run / "stream_summary.json").read_text())
     return {**{k: summary.get(k) for k in STREAM_KEYS}, "peak_rss_mb": measured["peak_rss_mb"],
+            "host_steal_share": measured["host_steal_share"],
             "cpu_share_of_2_cores": round(measured["cpu_s"] / measured["wall_s"] / 2, 3),
             "load_average_before": before, "load_average_after": load_average()}
 
