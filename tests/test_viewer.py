@@ -485,3 +485,32 @@ def test_openmp_wait_policy_is_chosen_before_torch_loads(command, given, expecte
              "assert 'torch' not in sys.modules; print(os.environ.get('OMP_WAIT_POLICY'))")
     out = subprocess.run([sys.executable, "-c", probe], env=env, cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == str(expected)
+
+
+FAULTS_SCRIPT = """
+import resource, sys
+import numpy as np
+if sys.argv[1] == "keep":
+    from voxfuse.viewer.memory import keep_freed_memory
+    assert keep_freed_memory()
+for _ in range(3):  # warm up: the heap grows to the frames' size once
+    arrays = [np.ones(n) for n in (1_500_000, 3_000_000, 900_000, 3_900_000)]
+    del arrays
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(10):  # frames of arrays of 7-31 MB, allocated, touched and freed
+    arrays = [np.ones(n) for n in (1_500_000, 3_000_000, 900_000, 3_900_000)]
+    del arrays
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="mallopt and minor-fault counts: Linux with glibc")
+def test_kept_freed_memory_spares_the_page_faults_of_each_frame():
+    faults = {}
+    for mode in ("default", "keep"):
+        out = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT, mode], capture_output=True, text=True, check=True)
+        faults[mode] = int(out.stdout.strip())
+    # 10 frames of 74 MB (18 000 pages each): glibc's own thresholds gave some back every frame
+    # (measured 14 000-29 000 in all), the kept memory none (measured 0)
+    assert faults["default"] > 5_000, faults
+    assert faults["keep"] < faults["default"] / 20, faults

@@ -39,6 +39,7 @@ import viser
 from ..errors import VoxfuseError
 from ..runs import FittedScene
 from .cameras import frustum_segments, opencv_camera, up_direction, vertical_fov
+from .memory import keep_freed_memory
 from .network import LOCAL_HOST, check_host, check_port_free
 from .resolution import MovingResolution
 from .shading import MODES, depth_range, shade
@@ -120,6 +121,7 @@ class Viewer:
                  still_s: float = 0.1, render_threads: int = 1, label: str = "voxfuse"):
         check_host(host, allow_remote)
         check_port_free(host, port)
+        keep_freed_memory()  # frames reuse freed memory instead of faulting pages in again
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own banner
             self._server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
         if port and self._server.get_port() != port:  # taken between the check and the bind
