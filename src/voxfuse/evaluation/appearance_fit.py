@@ -9,7 +9,7 @@ the code ``z`` (``D`` numbers, from 0, the training frames' mean) to
     min_z  mean_r |sum_i w_i sigmoid(F_i[:3] + MLP(F_i, gamma(d_r), z)) + (1 - sum_i w_i) c_bg - C_r|^2
 
 for ``FIT_STEPS`` steps. A field trained with per-frame lighting (``train --frame-lighting``,
-:mod:`voxfuse.training.lighting`) has its light ``L`` fitted on the left half instead (after the
+:mod:`voxfuse.rendering.lighting`) has its light ``L`` fitted on the left half instead (after the
 code, if it has both), by linear least squares on the field's colour and normals. A field with
 neither has nothing to fit and is scored on the right halves alike, so fits with and without them
 are compared on the same pixels.

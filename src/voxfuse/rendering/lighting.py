@@ -15,7 +15,7 @@ are free (no other change of the light can be moved into the field). A run rende
 training frames' mean light (``FittedScene.light``).
 
 The normal of a ray is the opacity-weighted mean of its samples' unit normals
-``n_i = -grad D / |grad D|``, the raw density's gradient by central differences one vertex apart
+``n_i = -grad D / |grad D|``, the raw density's gradient by central differences one vertex either side
 (:func:`ray_normals`), computed without gradient: lighting explains colour, it does not move
 geometry. A held-out image's light is not among the training frames' (NeRF-W's protocol,
 :mod:`voxfuse.evaluation.appearance_fit`): :func:`fit_light` finds ``L`` on part of the image by

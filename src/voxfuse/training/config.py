@@ -98,7 +98,7 @@ class TrainConfig:
     lr_appearance: float = 5e-3
     lr_appearance_codes: float = 1e-2  # per-frame codes (GridConfig.appearance_code_size > 0)
     # Per-frame spherical-harmonic light on the field's colour, normals from the density
-    # (training/lighting.py, --frame-lighting).
+    # (rendering/lighting.py, --frame-lighting).
     frame_lighting: bool = False
     lr_lighting: float = 2e-2
     robust_trim: float = 0.0
