@@ -181,14 +181,23 @@ def transfer(prior: Path, dataset: Path, work: Path, budgets: list[float]) -> di
             for s in budgets:
                 run = cap / f"{'prior' if with_prior else 'scratch'}_{s:g}s"
                 extra = ["--prior", str(prior)] if with_prior else []
-                voxfuse(["train", str(cap), "--out", str(run), "--max-seconds", str(s), "--quiet", *extra])
-                voxfuse(["eval", str(run)])
-                voxfuse(["eval-geometry", str(run), "--gt", str(obj.folder), "--json", str(run / "geometry.json")])
+                if not (run / "metrics.json").is_file():  # a re-run keeps the fits already scored
+                    voxfuse(["train", str(cap), "--out", str(run), "--max-seconds", str(s), "--quiet", *extra])
+                    voxfuse(["eval", str(run)])
+                if not (run / "geometry.json").is_file():
+                    geo = subprocess.run(VOXFUSE + ["eval-geometry", str(run), "--gt", str(obj.folder), "--json",
+                                                    str(run / "geometry.json")], capture_output=True, text=True)
+                    if geo.returncode != 0:  # a field with no surface yet (a short budget) scores F = 0
+                        if "found no surface" not in geo.stderr:
+                            raise SystemExit(geo.stderr)
+                        (run / "geometry.json").write_text(json.dumps({"fscore": 0.0, "no_surface": geo.stderr.strip()}))
                 img = json.loads((run / "metrics.json").read_text())
                 geo = json.loads((run / "geometry.json").read_text())
+                summary = json.loads((run / "train_summary.json").read_text())
                 rows.append({"object": obj.name, "category": cat, "prior": with_prior, "seconds": s, "psnr": img["psnr"],
-                             "fscore": geo["fscore"]})
-    return {"status": "run", "rows": rows}
+                             "fscore": geo["fscore"], "iterations": summary["iterations"],
+                             "whole_command_s": summary.get("wall_seconds"), "no_surface": "no_surface" in geo})
+    return {"status": "run", "prior": str(prior), "rows": rows}
 
 
 def export_default(run: Path, minutes: float) -> dict:
@@ -241,6 +250,8 @@ def main() -> None:
     p.add_argument("--ablation-steps", type=int, default=300, help="steps of each ablation run")
     p.add_argument("--ddp-steps", type=int, default=10)
     p.add_argument("--grid", type=int, default=32)
+    p.add_argument("--prior", type=Path, help="the prior the transfer stage starts from (default: the main prior "
+                   "OUT/prior/main/prior.pt when the train stage made one, else the shipped models/prior_default.pt)")
     args = p.parse_args()
     stages = args.stages.split(",")
     procedural, real = args.data / "procedural", args.data / "real"
@@ -277,7 +288,8 @@ def main() -> None:
     if "ddp" in stages:
         result["ddp"] = ddp(procedural, work, args.ddp_steps)
     if "transfer" in stages:
-        result["transfer"] = transfer(main_prior / "prior.pt", real, work, [5, 15, 30, 60])
+        prior = args.prior or next(p for p in (main_prior / "prior.pt", REPO / "models" / "prior_default.pt") if p.is_file())
+        result["transfer"] = transfer(prior, real, work, [5, 15, 30, 60])
     write_json(result_path, result)
     print(json.dumps({k: v for k, v in result.items() if k != "machine"}, indent=2)[:6000])
 

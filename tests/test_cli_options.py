@@ -27,6 +27,7 @@ RANGES = {
     ("train", "--val-every"): ">= 0",  # 0 = no validation split
     ("train", "--max-seconds"): "> 0",
     ("train", "--max-epochs"): ">= 0",
+    ("train", "--prior-support"): ">= 0",
     ("train", "--iters"): ">= 0",  # 0 only with --prior (refused without it: an empty field)
     ("train", "--seed"): "from 0 to 4294967295",
     ("train", "--checkpoint-every"): ">= 0",

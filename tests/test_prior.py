@@ -24,7 +24,7 @@ from voxfuse.prior.config import OUTPUT_GRID, PriorConfig, PriorTrainConfig
 from voxfuse.prior.data import PriorDataset, training_example
 from voxfuse.prior.loss import prior_loss
 from voxfuse.prior.model import PriorNet, initial_density_bias
-from voxfuse.prior.predict import initial_field_from_prior, prior_box
+from voxfuse.prior.predict import initial_field_from_prior, keep_near_points, prior_box
 from voxfuse.prior.render import (
     GridField,
     box_samples,
@@ -391,6 +391,47 @@ def test_initial_field_from_prior_on_a_capture(tiny_prior, tiny_capture):
     small = dataclasses.replace(tiny_capture, images=tiny_capture.images[:, :4, :4], depths=None, masks=None)
     with pytest.raises(VoxfuseError, match="at least 32 px"):
         initial_field_from_prior(tiny_prior, small, GridConfig())
+
+
+def test_keep_near_points_hand_case():
+    field = random_field()  # 6 x 7 x 5 vertices, voxel 0.2, raw density mostly above 0
+    before = field.density.clone()
+    feats = field.features.clone()
+    centre = np.array([2, 3, 1])
+    lowered = keep_near_points(field, (field.lo + 0.2 * centre)[None], radius_voxels=1.0)
+    near = np.zeros(field.shape, bool)
+    for d in [(0, 0, 0), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]:
+        near[tuple(centre + d)] = True
+    assert math.isclose(lowered, 1 - 7 / field.density[..., 0].numel())
+    torch.testing.assert_close(field.density[near], before[near], rtol=0, atol=0)
+    torch.testing.assert_close(field.density[~near], before[~near].clamp(max=0.0), rtol=0, atol=0)
+    assert torch.equal(field.features, feats)
+    with pytest.raises(VoxfuseError, match="no depth points"):
+        keep_near_points(field, np.zeros((0, 3)), 1.0)
+
+
+def test_a_fit_from_the_prior_starts_empty_away_from_the_depth(tiny_prior, tiny_capture):
+    from scipy.spatial import cKDTree
+
+    from voxfuse.fields.bounds import depth_points
+    from voxfuse.training.config import preset
+    from voxfuse.training.trainer import prior_start
+
+    cfg = preset("tiny")
+    cfg.train = dataclasses.replace(cfg.train, prior=str(tiny_prior), iters=10)
+    whole, _ = initial_field_from_prior(tiny_prior, tiny_capture, cfg.grid)
+    start = prior_start(tiny_capture, cfg)
+    points = depth_points(tiny_capture, tiny_capture.splits["train"], seed=cfg.train.seed)
+    axes = [start.lo[a] + start.voxel_size * np.arange(start.shape[a]) for a in range(3)]
+    vertices = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    dist = torch.from_numpy(cKDTree(points).query(vertices)[0].reshape(start.shape))
+    radius = cfg.train.prior_support_voxels * start.voxel_size
+    far, near = dist > radius * 1.001, dist < radius * 0.999
+    assert far.any() and near.any()
+    assert torch.all(start.density[..., 0][far] <= 0) and torch.any(whole.density[..., 0][far] > 0)
+    assert torch.equal(start.density[..., 0][near], whole.density[..., 0][near])
+    cfg.train = dataclasses.replace(cfg.train, prior_support_voxels=0.0)
+    assert torch.equal(prior_start(tiny_capture, cfg).density, whole.density)
 
 
 def test_eval_scores_held_out_objects_per_category(tiny_prior, tiny_dataset, tmp_path):

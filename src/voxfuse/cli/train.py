@@ -118,6 +118,10 @@ def add_parser(sub, name: str) -> None:
                    help="start from a learned prior's prediction from the training views instead of an empty grid: "
                    "'default' (the prior shipped in models/) or a prior file or `voxfuse prior train` folder; with "
                    "--iters 0 the run is the prediction alone")
+    p.add_argument("--prior-support", type=options.nonnegative(), metavar="VOXELS",
+                   help="with --prior and depth: keep the prior's density only within VOXELS of its voxels of the "
+                   "training views' depth points, start empty elsewhere (default %g; 0 keeps all of it)"
+                   % RunConfig().train.prior_support_voxels)
     p.add_argument("--view", action="store_true",
                    help="watch the fit in a web browser (the viewer of `voxfuse view`, updated every 3 s; it "
                    "stays open after training until Ctrl-C)")
@@ -172,6 +176,10 @@ def resolve_config(args) -> RunConfig:
                 raise VoxfuseError(f"--prior {args.prior} and {option} {value}: the prior's prediction sets the "
                                    "starting grid and box; pass one or the other")
         train["prior"] = str(resolve_prior_path(args.prior).resolve())
+        if args.prior_support is not None:
+            train["prior_support_voxels"] = args.prior_support
+    elif args.prior_support is not None:
+        raise VoxfuseError("--prior-support without --prior: it only shapes a prior's start")
     elif args.iters == 0:
         raise VoxfuseError("--iters 0 without --prior would write an empty field; 0 iterations is for a prior's "
                            "prediction alone (--prior PRIOR)")

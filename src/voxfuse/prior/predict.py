@@ -78,6 +78,28 @@ def _cached_prior(path: str) -> LoadedPrior:
     return load_prior(path)
 
 
+def keep_near_points(field: VoxelField, points: np.ndarray, radius_voxels: float) -> float:
+    """Drop the density of ``field`` away from measured surfaces: every vertex farther than
+    ``radius_voxels * field.voxel_size`` from all ``points`` (world, ``[n, 3]``) gets raw density
+    ``min(D, 0)``, an empty grid's start (opacity ``alpha_init`` per step); features are kept. Returns
+    the fraction of vertices lowered. Example: one point at a vertex, radius 1 voxel: that vertex and
+    its 6 axis neighbours keep their density (the diagonal ones, sqrt(2) voxels away, do not).
+
+    Why (``voxfuse train --prior``): a few views cannot carve out what they do not see, so the prior's
+    guesses behind and beside the measured surfaces stayed in the fitted field as false surface."""
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0:
+        raise VoxfuseError("no depth points to keep the prior's density near")
+    axes = [field.lo[a] + field.voxel_size * np.arange(field.shape[a]) for a in range(3)]
+    vertices = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    dist, _ = cKDTree(np.asarray(points, np.float64)).query(vertices, distance_upper_bound=radius_voxels * field.voxel_size * (1 + 1e-9))
+    far = ~np.isfinite(dist).reshape(field.shape)
+    grid = field.density.numpy()[..., 0]
+    grid[far] = np.minimum(grid[far], 0.0)
+    return float(far.mean())
+
+
 def input_views_of_capture(capture: Capture, max_views: int = MAX_INPUT_VIEWS) -> np.ndarray:
     """The capture's training frames (nerfstudio ``train_filenames``), at most ``max_views`` of them
     spread evenly."""

@@ -113,6 +113,10 @@ class TrainConfig:
     # A learned prior file (voxfuse.prior): the fit starts from its prediction from the training
     # views (the coarse phase is skipped) instead of from an empty grid. None = from scratch.
     prior: str | None = None
+    # With depth: the prior's density is kept only within this many of its voxels of the training
+    # views' depth points (prior.predict.keep_near_points; chosen on held-out procedural objects,
+    # docs/benchmarks.md); elsewhere the fit starts empty. 0 = keep all of it.
+    prior_support_voxels: float = 1.5
 
 
 @dataclass

@@ -167,14 +167,20 @@ def _frame_lighting(cfg: RunConfig, n_frames: int, saved: dict | None) -> FrameL
 def prior_start(capture: Capture, cfg: RunConfig) -> VoxelField:
     """The prior's prediction from the capture's training views (``cfg.train.prior``), as a start;
     ``cfg.grid`` takes the prior's decoder settings so that the run reloads the same decoder. A fit
-    starts from the network's own grid (its growth schedule refines it); ``iters 0``, the prediction
-    alone, is on the prior's output grid (as ``voxfuse prior eval`` scores it)."""
+    starts from the network's own grid (its growth schedule refines it), with the density kept only
+    near the training views' depth points when they have depth (``prior_support_voxels``,
+    :func:`~voxfuse.prior.predict.keep_near_points`); ``iters 0``, the prediction alone, is on the
+    prior's output grid, unpruned (as ``voxfuse prior eval`` scores it)."""
     from ..prior.config import OUTPUT_GRID
-    from ..prior.predict import initial_field_from_prior  # torch encoder: only imported with --prior
+    from ..prior.predict import initial_field_from_prior, keep_near_points  # torch encoder: only imported with --prior
 
-    output_grid = OUTPUT_GRID if cfg.train.iters == 0 else None
-    field, _ = initial_field_from_prior(cfg.train.prior, capture, cfg.grid, output_grid)  # its background: as initial_state's
+    fit = cfg.train.iters > 0
+    field, _ = initial_field_from_prior(cfg.train.prior, capture, cfg.grid, None if fit else OUTPUT_GRID)  # its background: as initial_state's
     cfg.grid = field.cfg
+    support = cfg.train.prior_support_voxels
+    points = depth_points(capture, capture.splits["train"], seed=cfg.train.seed) if fit and support > 0 and capture.depths is not None else []
+    if len(points):
+        keep_near_points(field, points, support)
     return field
 
 
