@@ -481,5 +481,7 @@ def test_train_from_the_prior(tiny_prior, tiny_capture, nerfstudio_dir, tmp_path
     # Options that contradict the prior, and --iters 0 without one, are refused with one line.
     assert main(["train", str(nerfstudio_dir), "--out", str(tmp_path / "e1"), "--iters", "0"]) == 2
     assert main(common + ["--out", str(tmp_path / "e2"), "--bbox", "0", "0", "0", "1", "1", "1"]) == 2
+    assert main(["train", str(nerfstudio_dir), "--out", str(tmp_path / "e3"), "--prior-support", "1"]) == 2
     err = capsys.readouterr().err
-    assert "--iters 0 without --prior" in err and "--bbox" in err and "Traceback" not in err
+    assert "--iters 0 without --prior" in err and "--bbox" in err and "--prior-support without --prior" in err
+    assert "Traceback" not in err
