@@ -115,7 +115,7 @@ class TrainConfig:
     prior: str | None = None
     # With depth: the prior's density is kept only within this many of its voxels of the training
     # views' depth points (prior.predict.keep_near_points; chosen on held-out procedural objects,
-    # docs/benchmarks.md); elsewhere the fit starts empty. 0 = keep all of it.
+    # docs/validation.md); elsewhere the fit starts empty. 0 = keep all of it.
     prior_support_voxels: float = 1.5
 
 
