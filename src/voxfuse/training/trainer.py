@@ -178,9 +178,10 @@ def prior_start(capture: Capture, cfg: RunConfig) -> VoxelField:
     field, _ = initial_field_from_prior(cfg.train.prior, capture, cfg.grid, None if fit else OUTPUT_GRID)  # its background: as initial_state's
     cfg.grid = field.cfg
     support = cfg.train.prior_support_voxels
-    points = depth_points(capture, capture.splits["train"], seed=cfg.train.seed) if fit and support > 0 and capture.depths is not None else []
-    if len(points):
-        keep_near_points(field, points, support)
+    if fit and support > 0 and capture.depths is not None:
+        points = depth_points(capture, capture.splits["train"], seed=cfg.train.seed)
+        if len(points):
+            keep_near_points(field, points, support)
     return field
 
 
