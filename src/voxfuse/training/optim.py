@@ -43,7 +43,7 @@ class SparseGridAdam:
     def state(self) -> dict:
         """The moments of the rows (vertices of the ``[..., C]`` grid) ever updated: every other row
         is exactly zero, so a checkpoint stores only those (a 10 s chair stream: 10 % of its grid's
-        rows, 340 -> 141 MB of checkpoint). :meth:`load_state` restores them bit-exactly."""
+        rows, 325 -> 135 MB of checkpoint). :meth:`load_state` restores them bit-exactly."""
         n_ch = self.grid.shape[-1]
         rows = np.flatnonzero(self.updated)
         return {"rows": torch.from_numpy(rows), "m": torch.from_numpy(self.m.reshape(-1, n_ch)[rows]),
