@@ -8,8 +8,10 @@ training). Stages (``--stages``, default all, in this order):
   torchrun processes (on this shared CPU two 1-thread processes ran 4-5x faster than one 2-thread one).
 * ``export``: copy it to models/prior_default.pt (what `--prior default` loads) and write
   models/README.md from its record (data, steps, time, commit). `make prior` = stages train,export.
-* ``ablation``: pretrained vs randomly initialised encoder, the same number of steps each, scored on
-  the real objects with 3 RGB-D views (PSNR, F-score).
+* ``ablation``: pretrained vs randomly initialised encoder, the same number of steps each, with the
+  encoder's maps as they come and normalised per image (``--feature-norm``: a random encoder's maps
+  are 1e3-1e4 times smaller than ImageNet's), scored on the real objects with 3 RGB-D views (PSNR,
+  F-score).
 * ``feedforward``: the main prior alone from 3 RGB-D views (no per-scene optimisation) versus Open3D
   TSDF fusion (`voxfuse.baselines.tsdf`, voxel 1/250 of the diagonal, weight threshold 1) of the same
   3 views, F-score at 1 % of the diagonal, per category; prediction time per object.
@@ -268,7 +270,8 @@ def main() -> None:
         result["export"] = export_default(main_prior, args.minutes)
     if "ablation" in stages:
         abl = {}
-        for name, flag in (("pretrained", []), ("random_init", ["--no-pretrained"])):
+        for name, flag in (("pretrained", []), ("random_init", ["--no-pretrained"]), ("pretrained_norm", ["--feature-norm"]),
+                           ("random_init_norm", ["--no-pretrained", "--feature-norm"])):
             run = work / f"ablation_{name}"
             abl[name] = {"train": train(procedural, run, [*common, "--max-steps", str(args.ablation_steps), *flag])}
             ev = evaluate(run, real, work / f"ablation_{name}_3v.json", 3)

@@ -485,3 +485,26 @@ def test_train_from_the_prior(tiny_prior, tiny_capture, nerfstudio_dir, tmp_path
     err = capsys.readouterr().err
     assert "--iters 0 without --prior" in err and "--bbox" in err and "--prior-support without --prior" in err
     assert "Traceback" not in err
+
+
+def test_feature_norm_makes_the_prediction_blind_to_the_encoder_maps_scale(tiny_dataset, monkeypatch):
+    """``feature_norm``: each encoder map is normalised per image before its projection, so scaling
+    the encoder's output (ImageNet's maps have a std of about 10, a random encoder's about 1e-3)
+    leaves the prediction unchanged; without it the prediction follows the scale."""
+    from voxfuse.encoders.efficientnet import EfficientNetFeatures
+
+    ds = PriorDataset(tiny_dataset, "train", min_views=3)
+    ex = training_example(ds.objects[0], np.random.default_rng(0), 2, 2, 128, 0.0, TINY.image_size)
+    lo, voxel = prior_box(ex.views.world_from_cam.double().numpy(), TINY)
+    encode = EfficientNetFeatures.forward
+    outputs = {}
+    for norm in (False, True):
+        net = PriorNet(dataclasses.replace(TINY, feature_norm=norm), seed=3)
+        with torch.no_grad():
+            net.skip.weight.normal_(0.0, 0.1)  # a skip that reads the feature channels too
+            for scale in (1.0, 8.0):
+                monkeypatch.setattr(EfficientNetFeatures, "forward", lambda self, x, s=scale: [s * m for m in encode(self, x)])
+                outputs[norm, scale] = net(ex.views, lo, voxel, True)
+    for k in (0, 1):  # density, features
+        torch.testing.assert_close(outputs[True, 8.0][k], outputs[True, 1.0][k], atol=1e-4, rtol=1e-4)
+        assert not torch.allclose(outputs[False, 8.0][k], outputs[False, 1.0][k], atol=1e-3)

@@ -39,6 +39,7 @@ def add_parser(sub, name: str) -> None:
     t.add_argument("--grid", type=options.count(8, 128), metavar="N", help=f"vertices per side of the predicted cube (default {DEFAULTS_P.grid})")
     t.add_argument("--frozen", action="store_true", help="freeze the EfficientNet (default: fine-tune it)")
     t.add_argument("--no-pretrained", action="store_true", help="random-init encoder instead of the ImageNet weights (ablation)")
+    t.add_argument("--feature-norm", action="store_true", help="normalise each encoder map per image (zero mean, unit variance) before its projection")
     t.add_argument("--rgb-only-prob", type=options.fraction(), default=DEFAULTS_T.rgb_only_prob, metavar="P",
                    help="share of examples given without depth (default %(default)s)")
     t.add_argument("--mask-weight", type=options.nonnegative(), default=DEFAULTS_T.mask_weight, help="mask loss weight, 0 = off (default %(default)s)")
@@ -87,7 +88,8 @@ def run_train(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    pcfg = PriorConfig(pretrained=not args.no_pretrained, frozen=args.frozen, grid=args.grid or DEFAULTS_P.grid)
+    pcfg = PriorConfig(pretrained=not args.no_pretrained, frozen=args.frozen, grid=args.grid or DEFAULTS_P.grid,
+                       feature_norm=args.feature_norm)
     tcfg = PriorTrainConfig(
         dataset=str(args.dataset), max_steps=args.max_steps, max_minutes=args.max_minutes, batch=args.batch,
         views=args.views, rays=args.rays, rgb_only_prob=args.rgb_only_prob, lr=args.lr, lr_encoder=args.lr_encoder,

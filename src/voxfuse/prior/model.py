@@ -134,6 +134,8 @@ class PriorNet(nn.Module):
         trunc = self.cfg.truncation_voxels * voxel_size
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.frozen):
             encoded = self.encoder(views.images)
+        if self.cfg.feature_norm:
+            encoded = [F.group_norm(m, 1) for m in encoded]
         maps = [r(m) for r, m in zip(self.reduce, encoded)]
         vol = lift_views(maps, views, lo, voxel_size, (n, n, n), trunc, use_depth)[None]
         out = self.volume(vol) + self.skip(vol)
