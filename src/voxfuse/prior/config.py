@@ -40,7 +40,7 @@ class PriorConfig:
     pretrained: bool = True
     frozen: bool = False
     # Each encoder map normalised per image, (f - mean) / std over its channels and pixels, before the
-    # 1x1 projection: ImageNet's maps have a std of 8-12, a randomly initialised encoder's 1e-4 to 1e-2
+    # 1x1 projection: ImageNet's maps have a std of 8-12, a randomly initialised encoder's 1e-5 to 1e-2
     # (docs/benchmarks.md, "Pretrained encoder against a random initialisation").
     feature_norm: bool = False
     field: GridConfig = dataclasses.field(default_factory=GridConfig)
